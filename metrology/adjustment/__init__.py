@@ -1,0 +1,1 @@
+"""Least-squares machinery shared by the multilateration and wMPS engines."""

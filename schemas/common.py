@@ -1,0 +1,71 @@
+"""Shared wire types. Every float is finite (NaN / inf rejected); missing readings are null."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+PositiveFinite = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Reading = Finite | None  # null = no reading (beam broken, not seen), never a zero
+Identifier = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+
+
+class Strict(BaseModel):
+    """Base of every wire model: unknown fields are an error, floats must be finite."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+LENGTH_UNITS = {"mm": 1.0, "m": 1000.0, "um": 1e-3}
+ANGLE_UNITS = {"rad": 1.0, "deg": 3.141592653589793 / 180.0}
+
+
+class Units(Strict):
+    """Units of the numbers in ``data``; the service converts to mm and rad on arrival."""
+
+    length: Literal["mm", "m", "um"] = "mm"
+    angle: Literal["rad", "deg"] = "rad"
+
+    @property
+    def length_to_mm(self) -> float:
+        return LENGTH_UNITS[self.length]
+
+    @property
+    def angle_to_rad(self) -> float:
+        return ANGLE_UNITS[self.angle]
+
+
+class Instrument(Strict):
+    """An instrument's identity for traceability (station / transmitter / receiver)."""
+
+    id: Identifier
+    serial: str = Field(min_length=1, max_length=100)
+    model: str | None = Field(None, max_length=100)
+
+
+class ReferenceArtefact(Strict):
+    """A reference used in the session (scale bar, control-point set) with its own calibration."""
+
+    id: Identifier
+    kind: Literal["scale_bar", "control_points", "reference_length", "other"]
+    certificate: str | None = Field(None, max_length=200, description="Calibration certificate id.")
+    value: Finite | None = Field(None, description="Certified value (e.g. bar length), in units.")
+    uncertainty: PositiveFinite | None = Field(
+        None, description="Standard uncertainty (k=1) of the value, in units."
+    )
+
+
+class SessionMeta(Strict):
+    """What every upload carries besides its data."""
+
+    network_id: Identifier
+    units: Units = Units()
+    measured_at: datetime
+    operator: str = Field(min_length=1, max_length=200)
+    instruments: list[Instrument] = Field(default_factory=list, max_length=1000)
+    reference_artefacts: list[ReferenceArtefact] = Field(default_factory=list, max_length=1000)
+    notes: str | None = Field(None, max_length=4000)

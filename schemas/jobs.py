@@ -1,0 +1,47 @@
+"""Jobs as the API shows them."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+
+class JobError(BaseModel):
+    reason: str = Field(description="Machine-readable code, e.g. degenerate_geometry.")
+    message: str
+    field: str | None = None
+
+
+class JobOut(BaseModel):
+    id: str
+    network_id: str
+    session_id: str
+    kind: str
+    status: Literal["queued", "running", "succeeded", "failed"]
+    attempts: int
+    created_by: str
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    duration_s: float | None
+    error: JobError | None
+    calibration_version_id: str | None = Field(
+        None, description="Measurement: the calibration version used."
+    )
+    links: dict[str, str]
+
+
+class SessionAccepted(BaseModel):
+    session_id: str
+    sha256: str
+    job: JobOut
+
+
+class JobResultOut(BaseModel):
+    job_id: str
+    kind: str
+    summary: dict[str, Any]
+    result: dict[str, Any]
+    calibration_version: dict[str, Any] | None = None

@@ -1,0 +1,297 @@
+"""Session uploads: one measurement campaign, discriminated by ``kind``.
+
+Array conventions: ``lengths[j][i]`` is target j seen by station i (rows = targets,
+columns = stations, in the order of ``stations``); wMPS ``angles[t][p]`` is transmitter t,
+plane p (0 or 1) in the order of ``transmitters``. null = no reading.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+from pydantic_core import PydanticCustomError
+
+from schemas.common import (
+    Finite,
+    Identifier,
+    PositiveFinite,
+    Reading,
+    SessionMeta,
+    Strict,
+    Vec3,
+)
+
+MAX_TARGETS = 200_000
+MAX_STATIONS = 64
+
+
+def _check_rows(rows: list[list] | None, width: int, what: str, field: str) -> None:
+    """Every row of a readings table has exactly ``width`` entries."""
+    if rows is None:
+        return
+    for j, row in enumerate(rows):
+        if len(row) != width:
+            raise PydanticCustomError(
+                "shape",
+                "{field}[{row}] has {got} values, expected {want} (one per {what})",
+                {"field": field, "row": j, "got": len(row), "want": width, "what": what},
+            )
+
+
+def _unique_ids(ids: list[str], field: str) -> None:
+    seen: set[str] = set()
+    for k, i in enumerate(ids):
+        if i in seen:
+            raise PydanticCustomError(
+                "duplicate", "{field}[{index}].id {id!r} is repeated",
+                {"field": field, "index": k, "id": i},
+            )
+        seen.add(i)
+
+
+# --- multilateration ---------------------------------------------------------------------
+
+
+class StationIn(Strict):
+    id: Identifier
+    nominal: Vec3 | None = Field(None, description="Nominal position (start value), length units.")
+    sigma: PositiveFinite | None = Field(None, description="This station's length noise (k=1).")
+
+
+class SelfCalOptionsIn(Strict):
+    datum: Literal["321", "free"] = Field("321", description="3-2-1 (B1 origin, B2 on +x, B3 "
+                                          "in xy) or free network (inner constraints).")
+    robust: Literal["none", "huber"] = "none"
+    reject_outliers: bool = True
+    alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(0.001, description="Data-snooping level.")
+    monte_carlo_trials: Annotated[int, Field(ge=0, le=20_000)] = 0
+    max_iterations: Annotated[int, Field(ge=1, le=500)] = 100
+    seed: int | None = None
+
+
+class MultilaterationSelfCalData(Strict):
+    stations: list[StationIn] = Field(min_length=1, max_length=MAX_STATIONS)
+    lengths: list[list[Reading]] = Field(
+        min_length=1, max_length=MAX_TARGETS,
+        description="Relative interferometer lengths l_ij = |P_j-B_i| - |P_0-B_i|, rows = targets.",
+    )
+    absolute: list[list[Reading]] | None = Field(
+        None, description="Optional ADM absolute distances |P_j - B_i|, same shape as lengths."
+    )
+    sigma: PositiveFinite = Field(description="Length noise sigma (k=1), length units.")
+    options: SelfCalOptionsIn = SelfCalOptionsIn()
+
+    @model_validator(mode="after")
+    def _shapes(self) -> MultilaterationSelfCalData:
+        n = len(self.stations)
+        _unique_ids([s.id for s in self.stations], "stations")
+        _check_rows(self.lengths, n, "station", "lengths")
+        _check_rows(self.absolute, n, "station", "absolute")
+        if self.absolute is not None and len(self.absolute) != len(self.lengths):
+            raise PydanticCustomError(
+                "shape", "absolute has {got} rows, lengths has {want}",
+                {"got": len(self.absolute), "want": len(self.lengths)},
+            )
+        return self
+
+
+class ReferencePoint(Strict):
+    """A measured point whose true coordinates are known independently (for E_n checks)."""
+
+    index: Annotated[int, Field(ge=0)] = Field(description="Row of the point in the readings.")
+    coordinates: Vec3
+    uncertainty: PositiveFinite = Field(description="Standard uncertainty per axis, length units.")
+
+
+class MultilaterationMeasureData(Strict):
+    calibration_version: Literal["active"] | Annotated[int, Field(ge=1)] = "active"
+    station_ids: list[Identifier] = Field(min_length=1, max_length=MAX_STATIONS,
+                                          description="Column order of lengths.")
+    lengths: list[list[Reading]] = Field(min_length=1, max_length=1_000_000)
+    sigma: PositiveFinite
+    point_ids: list[Identifier] | None = None
+    reference_points: list[ReferencePoint] = Field(default_factory=list, max_length=10_000)
+
+    @model_validator(mode="after")
+    def _shapes(self) -> MultilaterationMeasureData:
+        _check_rows(self.lengths, len(self.station_ids), "station", "lengths")
+        if self.point_ids is not None and len(self.point_ids) != len(self.lengths):
+            raise PydanticCustomError("shape", "point_ids has {got} ids for {want} rows",
+                                      {"got": len(self.point_ids), "want": len(self.lengths)})
+        for r in self.reference_points:
+            if r.index >= len(self.lengths):
+                raise PydanticCustomError("range", "reference_points index {i} >= {m} rows",
+                                          {"i": r.index, "m": len(self.lengths)})
+        return self
+
+
+class Box(Strict):
+    min: Vec3
+    max: Vec3
+    step: PositiveFinite = Field(description="Grid spacing of the PDOP map, length units.")
+
+    @model_validator(mode="after")
+    def _order(self) -> Box:
+        if any(a >= b for a, b in zip(self.min, self.max, strict=True)):
+            raise PydanticCustomError("range", "box min must be below max on every axis", {})
+        n = 1
+        for a, b in zip(self.min, self.max, strict=True):
+            n *= int((b - a) / self.step) + 1
+        if n > 2_000_000:
+            raise PydanticCustomError("range", "PDOP grid of {n} points is too large (max 2e6)",
+                                      {"n": n})
+        return self
+
+
+class MultilaterationPlanData(Strict):
+    stations: list[StationIn] = Field(min_length=1, max_length=MAX_STATIONS)
+    targets: list[Vec3] = Field(min_length=1, max_length=MAX_TARGETS)
+    sigma: PositiveFinite
+    datum: Literal["321", "free"] = "321"
+    volume: Box | None = None
+    pdop_threshold: PositiveFinite = 1.5275
+
+    @model_validator(mode="after")
+    def _nominals(self) -> MultilaterationPlanData:
+        _unique_ids([s.id for s in self.stations], "stations")
+        for k, s in enumerate(self.stations):
+            if s.nominal is None:
+                raise PydanticCustomError("missing", "stations[{k}].nominal is required to plan",
+                                          {"k": k})
+        return self
+
+
+# --- wMPS ----------------------------------------------------------------------------------
+
+Plane = tuple[Finite, Finite, Finite, Finite]
+AnglePair = tuple[Reading, Reading]
+
+
+class Pose(Strict):
+    """Global -> transmitter: p = R X + T, R from a rotation vector (angle units)."""
+
+    rotation_vector: Vec3
+    translation: Vec3
+
+
+class TransmitterIn(Strict):
+    id: Identifier
+    planes: tuple[Plane, Plane] = Field(description="(a, b, c, d) of both fans at scan angle 0.")
+    nominal_pose: Pose | None = None
+
+
+class ControlPoint(Strict):
+    coordinates: Vec3
+    sigma: PositiveFinite = Field(description="Standard uncertainty per axis, length units.")
+
+
+class ReceiverObservation(Strict):
+    id: Identifier
+    angles: list[AnglePair] = Field(description="Scan angles per transmitter: [plane 0, plane 1].")
+    control_point: ControlPoint | None = None
+
+
+class ScaleBar(Strict):
+    receiver_a: Identifier
+    receiver_b: Identifier
+    length: PositiveFinite
+    sigma: PositiveFinite
+
+
+class WmpsOrientationData(Strict):
+    transmitters: list[TransmitterIn] = Field(min_length=1, max_length=64)
+    receivers: list[ReceiverObservation] = Field(min_length=1, max_length=MAX_TARGETS)
+    scale_bars: list[ScaleBar] = Field(default_factory=list, max_length=10_000)
+    sigma_angle: PositiveFinite = Field(description="Scan-angle noise (k=1), angle units.")
+    alpha: Annotated[float, Field(gt=0, lt=0.5)] = 0.001
+
+    @model_validator(mode="after")
+    def _shapes(self) -> WmpsOrientationData:
+        _unique_ids([t.id for t in self.transmitters], "transmitters")
+        _unique_ids([r.id for r in self.receivers], "receivers")
+        t = len(self.transmitters)
+        _check_rows([r.angles for r in self.receivers], t, "transmitter", "receivers[].angles")
+        ids = {r.id for r in self.receivers}
+        for k, bar in enumerate(self.scale_bars):
+            for end in (bar.receiver_a, bar.receiver_b):
+                if end not in ids:
+                    raise PydanticCustomError("unknown", "scale_bars[{k}] names unknown receiver "
+                                              "{r!r}", {"k": k, "r": end})
+        return self
+
+
+class ReferenceReceiver(Strict):
+    id: Identifier
+    position: Vec3
+    scans: list[list[AnglePair]] = Field(min_length=2, description="Repeated scans: [scan][t].")
+
+
+class WmpsMeasureData(Strict):
+    calibration_version: Literal["active"] | Annotated[int, Field(ge=1)] = "active"
+    transmitter_ids: list[Identifier] = Field(min_length=1, max_length=64)
+    references: list[ReferenceReceiver] = Field(default_factory=list, max_length=1000)
+    receivers: list[ReceiverObservation] = Field(min_length=1, max_length=1_000_000)
+    weighting: Literal["dynamic-nearest", "dynamic-idw", "unweighted", "linear"] = (
+        "dynamic-nearest"
+    )
+    sigma_angle: PositiveFinite | None = Field(
+        None, description="Angle noise for unweighted solutions; default from references."
+    )
+    reference_points: list[ReferencePoint] = Field(default_factory=list, max_length=10_000)
+
+    @model_validator(mode="after")
+    def _shapes(self) -> WmpsMeasureData:
+        t = len(self.transmitter_ids)
+        _check_rows([r.angles for r in self.receivers], t, "transmitter", "receivers[].angles")
+        for k, ref in enumerate(self.references):
+            _check_rows(ref.scans, t, "transmitter", f"references[{k}].scans")
+        if self.weighting.startswith("dynamic") and not self.references:
+            raise PydanticCustomError("missing", "dynamic weighting needs reference receivers", {})
+        return self
+
+
+# --- envelopes -----------------------------------------------------------------------------
+
+
+class MultilaterationSelfCalSession(SessionMeta):
+    kind: Literal["multilateration.selfcal"]
+    data: MultilaterationSelfCalData
+
+
+class MultilaterationMeasureSession(SessionMeta):
+    kind: Literal["multilateration.measure"]
+    data: MultilaterationMeasureData
+
+
+class MultilaterationPlanSession(SessionMeta):
+    kind: Literal["multilateration.plan"]
+    data: MultilaterationPlanData
+
+
+class WmpsOrientationSession(SessionMeta):
+    kind: Literal["wmps.orientation"]
+    data: WmpsOrientationData
+
+
+class WmpsMeasureSession(SessionMeta):
+    kind: Literal["wmps.measure"]
+    data: WmpsMeasureData
+
+
+SessionUpload = Annotated[
+    MultilaterationSelfCalSession
+    | MultilaterationMeasureSession
+    | MultilaterationPlanSession
+    | WmpsOrientationSession
+    | WmpsMeasureSession,
+    Field(discriminator="kind"),
+]
+
+SESSION_KINDS = {
+    "multilateration.selfcal": "multilateration",
+    "multilateration.measure": "multilateration",
+    "multilateration.plan": "multilateration",
+    "wmps.orientation": "wmps",
+    "wmps.measure": "wmps",
+}

@@ -1,0 +1,76 @@
+"""The FastAPI application: everything under /v1, RFC 9457 problems, OpenAPI with examples."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, FastAPI
+
+import metrology
+from schemas.sessions import SessionUpload
+from service.api import problems
+from service.api.routes import health, jobs, networks
+from service.settings import get_settings
+
+DESCRIPTION = """
+Calibration and positioning for large-volume metrology: laser-tracker multilateration
+networks and rotating-laser-plane systems (wMPS / iGPS).
+
+Upload a session (`POST /v1/sessions`, answered 202 with the job's location), poll the job
+(`GET /v1/jobs/{id}`), read its result and QA report. Lengths in mm and angles in rad
+unless a session's `units` say otherwise. Errors are RFC 9457 problem documents.
+"""
+
+
+def _extra_routers() -> list[APIRouter]:
+    """Routers of optional feature packages (registry, audit, reports) when present."""
+    out = []
+    for mod in ("service.api.routes.versions", "service.api.routes.audit",
+                "service.api.routes.reports"):
+        try:
+            out.append(__import__(mod, fromlist=["router"]).router)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+    return out
+
+
+def create_app(*, reconciler: bool | None = None) -> FastAPI:
+    settings = get_settings()
+    run_reconciler = settings.distributed if reconciler is None else reconciler
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        from service.dispatch import Reconciler
+
+        rec = Reconciler().start() if run_reconciler else None
+        yield
+        if rec:
+            rec.stop()
+
+    app = FastAPI(title="lvmcal", version=metrology.__version__, description=DESCRIPTION,
+                  lifespan=lifespan)
+    problems.install(app)
+    v1 = APIRouter(prefix="/v1")
+    for r in (health.router, networks.router, jobs.router, *_extra_routers()):
+        v1.include_router(r)
+    app.include_router(v1)
+    app.add_middleware(problems.BodySizeLimit, max_bytes=settings.max_body_bytes)
+
+    original = app.openapi
+
+    def openapi() -> dict:  # publish the upload union under a stable name
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = original()
+        from pydantic import TypeAdapter
+
+        upload = TypeAdapter(SessionUpload).json_schema(ref_template="#/components/schemas/{model}")
+        defs = upload.pop("$defs", {})
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        comps.update(defs)
+        comps["SessionUpload"] = upload
+        return schema
+
+    app.openapi = openapi
+    return app

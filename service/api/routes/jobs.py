@@ -1,0 +1,127 @@
+"""Uploads (202 + job location) and job state / result."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
+from fastapi.responses import JSONResponse
+from pydantic import TypeAdapter, ValidationError
+from sqlalchemy import select
+from sqlalchemy.orm import Session, undefer
+
+from schemas.jobs import JobOut, JobResultOut, SessionAccepted
+from schemas.sessions import SessionUpload
+from service.api.deps import db_session
+from service.api.problems import TYPE_BASE, problem, validation_errors
+from service.db.models import Job, JobResult
+from service.dispatch import publish_job
+from service.security import Actor, current_actor
+from service.usecases import jobs as jobs_uc
+from service.usecases import sessions as sessions_uc
+
+router = APIRouter(tags=["sessions and jobs"])
+_UPLOAD = TypeAdapter(SessionUpload)
+
+UPLOAD_EXAMPLE = {
+    "network_id": "cell-7", "kind": "multilateration.selfcal",
+    "measured_at": "2026-12-01T08:00:00Z", "operator": "J. Smith",
+    "units": {"length": "mm", "angle": "rad"},
+    "instruments": [{"id": "B1", "serial": "LTI-0042"}],
+    "data": {"stations": [{"id": "B1"}, {"id": "B2"}, {"id": "B3"}, {"id": "B4"}],
+             "lengths": [[12.5, -3.1, 40.2, 8.8], [None, 1.0, 2.0, 3.0]], "sigma": 0.001},
+}
+
+
+def job_out(job: Job) -> JobOut:
+    links = {"self": f"/v1/jobs/{job.id}", "result": f"/v1/jobs/{job.id}/result",
+             "session": f"/v1/sessions/{job.session_id}",
+             "report": f"/v1/jobs/{job.id}/report"}
+    return JobOut(id=job.id, network_id=job.network_id, session_id=job.session_id, kind=job.kind,
+                  status=job.status, attempts=job.attempts, created_by=job.created_by,
+                  created_at=job.created_at, started_at=job.started_at,
+                  finished_at=job.finished_at, duration_s=job.duration_s, error=job.error,
+                  calibration_version_id=job.calibration_version_id, links=links)
+
+
+@router.post(
+    "/sessions", status_code=status.HTTP_202_ACCEPTED, response_model=SessionAccepted,
+    summary="Upload a measurement session; its job is queued",
+    openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": "#/components/schemas/SessionUpload"},
+        "example": UPLOAD_EXAMPLE}}}},
+    responses={422: {"description": "Invalid upload (RFC 9457 problem)"},
+               413: {"description": "Body too large"}},
+)
+async def upload_session(request: Request, response: Response,
+                         idempotency_key: str | None = Header(None, max_length=200),
+                         db: Session = Depends(db_session),
+                         actor: Actor = Depends(current_actor)):
+    raw = await request.body()
+    ctype = request.headers.get("content-type", "").split(";")[0].strip()
+    if ctype != "application/json":
+        return problem(415, "Unsupported media type", detail="send application/json",
+                       instance=request.url.path, type_=TYPE_BASE + "media_type",
+                       errors=[{"field": "Content-Type", "reason": "unsupported",
+                                "message": f"got {ctype or 'none'}"}])
+    try:
+        upload = _UPLOAD.validate_json(raw)
+    except ValidationError as exc:
+        errs = validation_errors(exc.errors())
+        return problem(422, "Invalid session", instance=request.url.path, errors=errs,
+                       detail="; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
+                       type_=TYPE_BASE + "validation")
+    sess, job, created = sessions_uc.submit_session(db, upload, raw, ctype, actor.name,
+                                                    idempotency_key)
+    db.commit()
+    if created:
+        publish_job(job.id)
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return SessionAccepted(session_id=sess.id, sha256=sess.sha256, job=job_out(job))
+
+
+@router.get("/sessions/{session_id}", summary="A session's metadata")
+def get_session(session_id: str, db: Session = Depends(db_session)) -> dict:
+    s = sessions_uc.get_session_row(db, session_id)
+    return {"id": s.id, "network_id": s.network_id, "kind": s.kind, "sha256": s.sha256,
+            "size_bytes": s.size_bytes, "content_type": s.content_type,
+            "measured_at": s.measured_at, "operator": s.operator,
+            "uploaded_by": s.uploaded_by, "uploaded_at": s.uploaded_at,
+            "links": {"raw": f"/v1/sessions/{s.id}/raw"}}
+
+
+@router.get("/sessions/{session_id}/raw", summary="The upload exactly as received")
+def get_session_raw(session_id: str, db: Session = Depends(db_session)) -> Response:
+    s = sessions_uc.get_session_row(db, session_id)
+    return Response(s.raw, media_type=s.content_type,
+                    headers={"Digest": f"sha-256={s.sha256}", "ETag": f'"{s.sha256}"'})
+
+
+@router.get("/jobs", response_model=list[JobOut], summary="List jobs")
+def list_jobs(network_id: str | None = None, status_: str | None = Query(None, alias="status"),
+              limit: int = Query(50, ge=1, le=500), db: Session = Depends(db_session)):
+    stmt = select(Job).order_by(Job.created_at.desc()).limit(limit)
+    if network_id:
+        stmt = stmt.where(Job.network_id == network_id)
+    if status_:
+        stmt = stmt.where(Job.status == status_)
+    return [job_out(j) for j in db.execute(stmt).scalars()]
+
+
+@router.get("/jobs/{job_id}", response_model=JobOut, summary="A job's state")
+def get_job(job_id: str, db: Session = Depends(db_session)) -> JobOut:
+    return job_out(jobs_uc.get_job(db, job_id))
+
+
+@router.get("/jobs/{job_id}/result", response_model=JobResultOut,
+            summary="A succeeded job's result (409 while it is not finished)")
+def get_job_result(job_id: str, request: Request, db: Session = Depends(db_session)):
+    job = jobs_uc.get_job(db, job_id)
+    if job.status != "succeeded":
+        return problem(409, "Job has no result", detail=f"job is {job.status}",
+                       instance=request.url.path, type_=TYPE_BASE + "not_finished")
+    res = db.execute(select(JobResult).options(undefer(JobResult.payload))
+                     .where(JobResult.job_id == job_id)).scalar_one()
+    body = JobResultOut(job_id=job.id, kind=job.kind, summary=res.summary, result=res.payload,
+                        calibration_version=res.summary.get("calibration_version"))
+    return JSONResponse(body.model_dump(mode="json"))

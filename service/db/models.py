@@ -1,0 +1,225 @@
+"""Tables. The schema is built only by Alembic (``migrations/``); a test checks they agree.
+
+Relationships are ``lazy="raise"``: every query is explicit, in a repository or use case.
+Times are timezone-aware UTC.
+"""
+
+from __future__ import annotations
+
+import uuid
+from datetime import UTC, datetime
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.dialects.postgresql import JSONB
+from sqlalchemy.orm import Mapped, deferred, mapped_column
+
+from service.db.base import Base
+
+JSONType = JSON().with_variant(JSONB(), "postgresql")
+# SQLite only auto-increments INTEGER PRIMARY KEY; PostgreSQL gets a BIGINT identity.
+BigIntPK = BigInteger().with_variant(Integer(), "sqlite")
+
+JOB_STATUSES = ("queued", "running", "succeeded", "failed")
+VERSION_STATUSES = ("candidate", "approved", "active", "superseded", "rejected", "retired")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+class Network(Base):
+    """A physical installation: a cell's laser-tracker stations or wMPS transmitters."""
+
+    __tablename__ = "networks"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(32))  # multilateration | wmps
+    description: Mapped[str | None] = mapped_column(Text)
+    instruments: Mapped[list] = mapped_column(JSONType, default=list)  # ids + serials
+    tolerances: Mapped[dict] = mapped_column(JSONType, default=dict)
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Highest calibration version number issued; bumped under a row lock.
+    last_version: Mapped[int] = mapped_column(Integer, default=0)
+
+    __table_args__ = (CheckConstraint("kind IN ('multilateration', 'wmps')", name="kind"),)
+
+
+class MeasurementSession(Base):
+    """One upload, kept verbatim with its SHA-256 so any result can be recomputed."""
+
+    __tablename__ = "sessions"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    network_id: Mapped[str] = mapped_column(ForeignKey("networks.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(64))
+    raw: Mapped[bytes] = deferred(mapped_column(LargeBinary))
+    content_type: Mapped[str] = mapped_column(String(100))
+    sha256: Mapped[str] = mapped_column(String(64), index=True)
+    size_bytes: Mapped[int] = mapped_column(Integer)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200))
+    measured_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    operator: Mapped[str | None] = mapped_column(String(200))
+    uploaded_by: Mapped[str] = mapped_column(String(200))
+    uploaded_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (UniqueConstraint("network_id", "idempotency_key", name="idempotency"),)
+
+
+class Job(Base):
+    """A computation. Its state lives here: queued -> running -> succeeded | failed."""
+
+    __tablename__ = "jobs"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    network_id: Mapped[str] = mapped_column(ForeignKey("networks.id"), index=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id"), unique=True)
+    kind: Mapped[str] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    worker: Mapped[str | None] = mapped_column(String(200))
+    calibration_version_id: Mapped[str | None] = mapped_column(
+        ForeignKey("calibration_versions.id")
+    )  # the version a measurement job uses (resolved at submission)
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    queued_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    published_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    duration_s: Mapped[float | None] = mapped_column(Float)
+    error: Mapped[dict | None] = mapped_column(JSONType)
+
+    __table_args__ = (
+        CheckConstraint(
+            "status IN ('queued', 'running', 'succeeded', 'failed')", name="status"
+        ),
+        Index("ix_jobs_status_queued_at", "status", "queued_at"),
+    )
+
+
+class JobResult(Base):
+    """The outcome of a succeeded job: the engine's result and the QA report (JSON)."""
+
+    __tablename__ = "results"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), unique=True)
+    summary: Mapped[dict] = mapped_column(JSONType)
+    payload: Mapped[dict] = deferred(mapped_column(JSONType))
+    report: Mapped[dict | None] = deferred(mapped_column(JSONType))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Artifact(Base):
+    """A rendered document (HTML / PDF report) belonging to a job or a calibration version."""
+
+    __tablename__ = "artifacts"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"), index=True)
+    calibration_version_id: Mapped[str | None] = mapped_column(
+        ForeignKey("calibration_versions.id"), index=True
+    )
+    name: Mapped[str] = mapped_column(String(100))  # report.html, report.pdf
+    media_type: Mapped[str] = mapped_column(String(100))
+    content: Mapped[bytes] = deferred(mapped_column(LargeBinary))
+    sha256: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (
+        UniqueConstraint("job_id", "name", name="job_name"),
+        UniqueConstraint("calibration_version_id", "name", name="version_name"),
+    )
+
+
+class CalibrationVersion(Base):
+    """An immutable calibration record, numbered 1, 2, 3 ... per network."""
+
+    __tablename__ = "calibration_versions"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    network_id: Mapped[str] = mapped_column(ForeignKey("networks.id"), index=True)
+    number: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16), default="candidate")
+    kind: Mapped[str] = mapped_column(String(64))  # multilateration.selfcal | wmps.orientation
+    job_id: Mapped[str | None] = mapped_column(String(32), unique=True)  # producing job
+    parameters: Mapped[dict] = mapped_column(JSONType)  # engine calibration, less covariance
+    parameter_names: Mapped[list] = mapped_column(JSONType)
+    datum: Mapped[dict] = mapped_column(JSONType)
+    variance_factor: Mapped[float | None] = mapped_column(Float)
+    dof: Mapped[int | None] = mapped_column(Integer)
+    residual_stats: Mapped[dict] = mapped_column(JSONType, default=dict)
+    covariance: Mapped[bytes] = deferred(mapped_column(LargeBinary))  # little-endian float64
+    covariance_shape: Mapped[list] = mapped_column(JSONType)
+    covariance_dtype: Mapped[str] = mapped_column(String(16), default="<f8")
+    covariance_sha256: Mapped[str] = mapped_column(String(64))
+    inputs: Mapped[list] = mapped_column(JSONType)  # [{session_id, sha256}]
+    solver: Mapped[dict] = mapped_column(JSONType)  # name, settings, software version
+    content_sha256: Mapped[str] = mapped_column(String(64))
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    reviewed_by: Mapped[str | None] = mapped_column(String(200))
+    reviewed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    review_meaning: Mapped[str | None] = mapped_column(Text)
+    activated_by: Mapped[str | None] = mapped_column(String(200))
+    activated_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    status_changed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    status_reason: Mapped[str | None] = mapped_column(Text)
+
+    __table_args__ = (
+        UniqueConstraint("network_id", "number", name="network_number"),
+        CheckConstraint(
+            "status IN ('candidate', 'approved', 'active', 'superseded', 'rejected', 'retired')",
+            name="status",
+        ),
+    )
+
+
+class AuditEvent(Base):
+    """Append-only, hash-chained audit log: hash = SHA-256(prev_hash || canonical event)."""
+
+    __tablename__ = "audit_events"
+
+    seq: Mapped[int] = mapped_column(BigIntPK, primary_key=True, autoincrement=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    actor: Mapped[str] = mapped_column(String(200))
+    action: Mapped[str] = mapped_column(String(64))
+    subject_type: Mapped[str] = mapped_column(String(64))
+    subject_id: Mapped[str] = mapped_column(String(64), index=True)
+    network_id: Mapped[str | None] = mapped_column(String(64), index=True)
+    before_sha256: Mapped[str | None] = mapped_column(String(64))
+    after_sha256: Mapped[str | None] = mapped_column(String(64))
+    details: Mapped[dict] = mapped_column(JSONType, default=dict)
+    prev_hash: Mapped[str] = mapped_column(String(64))
+    hash: Mapped[str] = mapped_column(String(64), unique=True)
+
+
+class AuditHead(Base):
+    """One row: the chain's last sequence number and hash, locked to append."""
+
+    __tablename__ = "audit_head"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    seq: Mapped[int] = mapped_column(BigInteger, default=0)
+    hash: Mapped[str] = mapped_column(String(64))

@@ -1,0 +1,1 @@
+"""Calibration registry: immutable, numbered, reviewed calibration versions."""

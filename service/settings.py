@@ -1,0 +1,63 @@
+"""Service settings, read once from the environment (prefix ``LVMCAL_``).
+
+With no settings at all the service runs *embedded*: SQLite in ``data_dir`` and a
+database-polling job runner, no external server. Setting ``LVMCAL_DATABASE_URL`` to a
+PostgreSQL URL and ``LVMCAL_BROKER_URL`` to a Redis URL switches to the *distributed*
+deployment (Celery workers); the jobs table stays the system of record in both.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="LVMCAL_", extra="ignore")
+
+    data_dir: Path = Field(Path("var"), description="Where the embedded SQLite database lives.")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite.")
+    broker_url: str | None = Field(None, description="Celery broker; unset = embedded.")
+
+    max_body_bytes: int = Field(16 * 1024 * 1024, description="Largest accepted upload, bytes.")
+    job_time_limit_s: float = Field(600.0, description="Hard time limit of one job, seconds.")
+    job_max_attempts: int = Field(3, description="Attempts before a job that keeps crashing fails.")
+    heartbeat_s: float = Field(2.0, description="How often a running job refreshes its heartbeat.")
+    stale_after_s: float = Field(20.0, description="A running job silent this long is reclaimable.")
+    requeue_after_s: float = Field(30.0, description="Re-send a job still queued this long.")
+    reconcile_every_s: float = Field(5.0, description="Reconciler period, seconds.")
+    poll_interval_s: float = Field(0.25, description="Embedded runner idle poll period, seconds.")
+
+    api_tokens: dict[str, dict] = Field(
+        default_factory=dict,
+        description='Bearer tokens: {"<token>": {"name": "alice", "roles": ["submitter"]}}. '
+        "Empty = open development mode (actor from the X-Actor / X-Roles headers).",
+    )
+    failpoint_sleep_before_store_s: float = Field(
+        0.0, description="Fault injection for tests: sleep after solving, before storing."
+    )
+
+    @field_validator("api_tokens", mode="before")
+    @classmethod
+    def _parse_tokens(cls, v: object) -> object:
+        return json.loads(v) if isinstance(v, str) and v else (v or {})
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'lvmcal.sqlite3').resolve()}"
+
+    @property
+    def distributed(self) -> bool:
+        return bool(self.broker_url)
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process-wide settings (cached; tests clear the cache to change them)."""
+    return Settings()

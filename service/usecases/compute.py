@@ -1,0 +1,130 @@
+"""From a claimed job to its stored outcome: parse the verbatim upload, run the numerical
+core, build the QA report, then (in the caller's transaction) store everything."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic import TypeAdapter
+from sqlalchemy import select
+from sqlalchemy.orm import Session, undefer
+
+from schemas.sessions import SessionUpload
+from service.audit import append_event
+from service.db.engine import unit_of_work
+from service.db.models import (
+    Artifact,
+    CalibrationVersion,
+    Job,
+    JobResult,
+    MeasurementSession,
+    Network,
+    utcnow,
+)
+from service.registry.versions import NewCalibration, create_version, load_covariance
+
+log = logging.getLogger(__name__)
+_UPLOAD = TypeAdapter(SessionUpload)
+
+
+@dataclass
+class JobContext:
+    """Everything a runner may read: the parsed upload and, for measurements, the version."""
+
+    job_id: str
+    kind: str
+    upload: Any
+    network: dict[str, Any]
+    session: dict[str, Any]
+    calibration: dict[str, Any] | None = None  # version row fields + "covariance" ndarray
+
+
+@dataclass
+class Outcome:
+    """What a runner returns: JSON-able result, summary, optional new calibration."""
+
+    result: dict[str, Any]
+    summary: dict[str, Any]
+    calibration: NewCalibration | None = None
+    report: dict[str, Any] | None = None
+    artifacts: list[tuple[str, str, bytes]] = field(default_factory=list)
+
+
+def _runners():
+    from service.usecases.runners import multilateration, wmps
+
+    return {**multilateration.RUNNERS, **wmps.RUNNERS}
+
+
+def load_context(job_id: str) -> JobContext:
+    with unit_of_work() as db:
+        job = db.execute(select(Job).where(Job.id == job_id)).scalar_one()
+        sess = db.execute(select(MeasurementSession).options(undefer(MeasurementSession.raw))
+                          .where(MeasurementSession.id == job.session_id)).scalar_one()
+        net = db.get(Network, job.network_id)
+        calibration = None
+        if job.calibration_version_id:
+            v = db.execute(select(CalibrationVersion)
+                           .options(undefer(CalibrationVersion.covariance))
+                           .where(CalibrationVersion.id == job.calibration_version_id)
+                           ).scalar_one()
+            calibration = {"id": v.id, "number": v.number, "status": v.status,
+                           "parameters": v.parameters, "parameter_names": v.parameter_names,
+                           "datum": v.datum, "variance_factor": v.variance_factor, "dof": v.dof,
+                           "covariance": load_covariance(v), "content_sha256": v.content_sha256}
+        upload = _UPLOAD.validate_json(sess.raw)
+        return JobContext(
+            job_id=job.id, kind=job.kind, upload=upload,
+            network={"id": net.id, "name": net.name, "kind": net.kind,
+                     "tolerances": net.tolerances, "instruments": net.instruments},
+            session={"id": sess.id, "sha256": sess.sha256, "operator": sess.operator,
+                     "measured_at": sess.measured_at.isoformat() if sess.measured_at else None,
+                     "uploaded_by": sess.uploaded_by},
+            calibration=calibration,
+        )
+
+
+def compute_job(job_id: str) -> Outcome:
+    """Pure computation of a job (no writes). Raises MetrologyError on unsolvable data."""
+    ctx = load_context(job_id)
+    outcome = _runners()[ctx.kind](ctx)
+    try:
+        from service.reports import render_job_report
+    except ImportError:  # reports package not installed in this build
+        return outcome
+    report, artifacts = render_job_report(ctx, outcome)
+    outcome.report = report
+    outcome.artifacts.extend(artifacts)
+    return outcome
+
+
+def store_outcome(db: Session, claim, outcome: Outcome) -> None:
+    """Write result, artifacts, calibration version and audit events; mark the job done."""
+    job = db.get(Job, claim.job_id)
+    sess = db.get(MeasurementSession, job.session_id)
+    now = utcnow()
+    version = None
+    if outcome.calibration is not None:
+        version = create_version(db, network_id=job.network_id, job_id=job.id,
+                                 calib=outcome.calibration,
+                                 inputs=[{"session_id": sess.id, "sha256": sess.sha256}],
+                                 actor=job.created_by)
+        outcome.summary["calibration_version"] = {"id": version.id, "number": version.number}
+    db.add(JobResult(job_id=job.id, summary=outcome.summary, payload=outcome.result,
+                     report=outcome.report))
+    for name, media_type, content in outcome.artifacts:
+        db.add(Artifact(job_id=job.id, name=name, media_type=media_type, content=content,
+                        sha256=hashlib.sha256(content).hexdigest()))
+    job.status, job.finished_at, job.error = "succeeded", now, None
+    started = job.started_at if job.started_at.tzinfo else job.started_at.replace(tzinfo=now.tzinfo)
+    job.duration_s = (now - started).total_seconds()
+    append_event(db, actor=f"worker:{claim.worker}", action="job.succeeded", subject_type="job",
+                 subject_id=job.id, network_id=job.network_id,
+                 details={"attempt": claim.attempt, "summary": _small(outcome.summary)})
+
+
+def _small(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if isinstance(v, int | float | str | bool | None)}

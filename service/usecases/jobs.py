@@ -1,0 +1,198 @@
+"""Running a job: claim by conditional update, compute, store, commit — exactly once.
+
+The jobs table is the queue's source of truth, whichever runner delivers the job id
+(the embedded poller or a Celery task):
+
+* claim: ``UPDATE jobs SET status='running', attempts=attempts+1 ... WHERE id=:id AND
+  (status='queued' OR (status='running' AND heartbeat_at < now - stale_after))``; only the
+  worker whose update hit the row runs the job. A worker killed mid-job stops its heartbeat,
+  so after ``stale_after_s`` the job is claimable again.
+* store: the result, the calibration version and the audit events commit in one
+  transaction that first re-checks ownership (same worker, same attempt, still running).
+  A worker that lost the job (it was presumed dead and re-claimed) cannot store twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from datetime import UTC, timedelta
+
+from sqlalchemy import and_, or_, select, update
+from sqlalchemy.orm import Session
+
+from metrology.errors import MetrologyError
+from service.audit import append_event
+from service.db.engine import unit_of_work
+from service.db.models import Job, JobResult, utcnow
+from service.settings import get_settings
+from service.usecases.errors import NotFound
+
+log = logging.getLogger(__name__)
+
+
+class JobTimeout(Exception):
+    """Raised inside a job that exceeded its time limit."""
+
+
+@dataclass(frozen=True)
+class Claim:
+    job_id: str
+    worker: str
+    attempt: int
+
+
+def _owned(claim: Claim):
+    return and_(Job.id == claim.job_id, Job.status == "running", Job.worker == claim.worker,
+                Job.attempts == claim.attempt)
+
+
+def claimable_job_ids(db: Session, limit: int = 10) -> list[str]:
+    """Queued jobs (oldest first) and running jobs whose worker went silent."""
+    stale = utcnow() - timedelta(seconds=get_settings().stale_after_s)
+    stmt = (select(Job.id).where(or_(Job.status == "queued",
+                                     and_(Job.status == "running", Job.heartbeat_at < stale)))
+            .order_by(Job.queued_at).limit(limit))
+    return list(db.execute(stmt).scalars())
+
+
+def claim_job(job_id: str, worker: str) -> Claim | None:
+    """Take the job if it is claimable; None if another worker has it or it is finished."""
+    settings = get_settings()
+    with unit_of_work() as db:
+        now = utcnow()
+        stale = now - timedelta(seconds=settings.stale_after_s)
+        res = db.execute(
+            update(Job)
+            .where(Job.id == job_id,
+                   or_(Job.status == "queued",
+                       and_(Job.status == "running", Job.heartbeat_at < stale)))
+            .values(status="running", attempts=Job.attempts + 1, worker=worker,
+                    started_at=now, heartbeat_at=now)
+            .execution_options(synchronize_session=False)
+        )
+        if res.rowcount != 1:
+            return None
+        job = db.execute(select(Job).where(Job.id == job_id)).scalar_one()
+        if job.attempts > job.max_attempts:
+            _finish_failed(db, job, {"reason": "too_many_attempts", "message":
+                                     f"gave up after {job.max_attempts} attempts"}, worker)
+            return None
+        append_event(db, actor=f"worker:{worker}", action="job.started", subject_type="job",
+                     subject_id=job.id, network_id=job.network_id,
+                     details={"attempt": job.attempts, "kind": job.kind})
+        return Claim(job_id, worker, job.attempts)
+
+
+def _finish_failed(db: Session, job: Job, error: dict, worker: str) -> None:
+    now = utcnow()
+    job.status, job.error, job.finished_at = "failed", error, now
+    if job.started_at:
+        job.duration_s = (now - _aware(job.started_at)).total_seconds()
+    append_event(db, actor=f"worker:{worker}", action="job.failed", subject_type="job",
+                 subject_id=job.id, network_id=job.network_id, details=error)
+
+
+def _aware(t):
+    return t if t.tzinfo else t.replace(tzinfo=UTC)
+
+
+class Heartbeat:
+    """Refreshes ``heartbeat_at`` of a claimed job from a daemon thread while it runs."""
+
+    def __init__(self, claim: Claim):
+        self.claim = claim
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="heartbeat")
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        period = get_settings().heartbeat_s
+        while not self._stop.wait(period):
+            try:
+                with unit_of_work() as db:
+                    db.execute(update(Job).where(_owned(self.claim))
+                               .values(heartbeat_at=utcnow())
+                               .execution_options(synchronize_session=False))
+            except Exception:  # a missed beat is not fatal; the next one retries
+                log.warning("heartbeat failed for job %s", self.claim.job_id, exc_info=True)
+
+
+def execute_job(job_id: str, worker: str,
+                timeout_errors: tuple[type[BaseException], ...] = (JobTimeout,)) -> str:
+    """Claim and run one job. Returns what happened: succeeded, failed, requeued, skipped, lost.
+
+    Idempotent: calling it for a finished or foreign job does nothing ("skipped").
+    ``timeout_errors`` are the exceptions a runner's time limit raises inside the job.
+    """
+    from service.usecases.compute import compute_job, store_outcome
+
+    claim = claim_job(job_id, worker)
+    if claim is None:
+        return "skipped"
+    settings = get_settings()
+    try:
+        with Heartbeat(claim):
+            outcome = compute_job(job_id)
+            if settings.failpoint_sleep_before_store_s:
+                time.sleep(settings.failpoint_sleep_before_store_s)
+        with unit_of_work() as db:
+            if not _still_owned(db, claim):
+                return "lost"
+            store_outcome(db, claim, outcome)
+        return "succeeded"
+    except MetrologyError as exc:
+        err = {"reason": exc.reason, "message": exc.message, "field": exc.field}
+        return _fail(claim, err)
+    except timeout_errors:
+        return _fail(claim, {"reason": "time_limit",
+                             "message": f"job exceeded its {settings.job_time_limit_s:g} s limit"})
+    except Exception as exc:
+        log.exception("job %s crashed (attempt %d)", job_id, claim.attempt)
+        with unit_of_work() as db:
+            if not _still_owned(db, claim):
+                return "lost"
+            job = db.get(Job, job_id)
+            if claim.attempt < job.max_attempts:
+                job.status, job.worker, job.queued_at, job.published_at = (
+                    "queued", None, utcnow(), None)
+                append_event(db, actor=f"worker:{worker}", action="job.requeued",
+                             subject_type="job", subject_id=job.id, network_id=job.network_id,
+                             details={"attempt": claim.attempt, "error": repr(exc)[:500]})
+                return "requeued"
+            _finish_failed(db, job, {"reason": "internal_error", "message": repr(exc)[:2000]},
+                           worker)
+            return "failed"
+
+
+def _still_owned(db: Session, claim: Claim) -> bool:
+    row = db.execute(select(Job).where(_owned(claim)).with_for_update()).scalar_one_or_none()
+    return row is not None
+
+
+def _fail(claim: Claim, error: dict) -> str:
+    with unit_of_work() as db:
+        if not _still_owned(db, claim):
+            return "lost"
+        _finish_failed(db, db.get(Job, claim.job_id), error, claim.worker)
+    return "failed"
+
+
+def get_job(db: Session, job_id: str) -> Job:
+    job = db.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"job {job_id!r} not found")
+    return job
+
+
+def get_result(db: Session, job_id: str) -> JobResult | None:
+    return db.execute(select(JobResult).where(JobResult.job_id == job_id)).scalar_one_or_none()

@@ -1,0 +1,47 @@
+"""Network use cases. Callers own the transaction (they commit or roll back)."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from schemas.networks import NetworkCreate
+from service.audit import append_event
+from service.db.models import Network
+from service.usecases.errors import Conflict, NotFound, Unprocessable
+
+
+def create_network(db: Session, body: NetworkCreate, actor: str) -> Network:
+    if db.get(Network, body.id) is not None:
+        raise Conflict(f"network {body.id!r} already exists", field="id", reason="exists")
+    net = Network(
+        id=body.id, name=body.name, kind=body.kind, description=body.description,
+        instruments=[i.model_dump() for i in body.instruments],
+        tolerances=body.tolerances.model_dump(), created_by=actor, last_version=0,
+    )
+    db.add(net)
+    db.flush()
+    append_event(db, actor=actor, action="network.created", subject_type="network",
+                 subject_id=net.id, network_id=net.id, details={"kind": net.kind})
+    return net
+
+
+def get_network(db: Session, network_id: str, *, field: str | None = None,
+                for_update: bool = False) -> Network:
+    stmt = select(Network).where(Network.id == network_id)
+    if for_update:
+        stmt = stmt.with_for_update()
+    net = db.execute(stmt).scalar_one_or_none()
+    if net is None:
+        if field:  # named in a body: the body is what is wrong
+            raise Unprocessable(f"unknown network {network_id!r}", field=field,
+                                reason="unknown_network")
+        raise NotFound(f"network {network_id!r} not found")
+    return net
+
+
+def list_networks(db: Session, *, limit: int, after: str | None) -> list[Network]:
+    stmt = select(Network).order_by(Network.id).limit(limit)
+    if after:
+        stmt = stmt.where(Network.id > after)
+    return list(db.execute(stmt).scalars())

@@ -1,0 +1,113 @@
+"""Multilateration job runners: self-calibration, measurement, layout planning."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from metrology.errors import ConvergenceError, DataError
+from metrology.multilateration import (
+    MultilaterationCalibration,
+    SelfCalOptions,
+    plan_layout,
+    self_calibrate,
+    trilaterate,
+)
+from service.registry.versions import NewCalibration
+from service.usecases.compute import JobContext, Outcome
+from service.usecases.runners.common import readings, reference_checks
+
+UNITS = {"length": "mm", "angle": "rad"}
+
+
+def run_selfcal(ctx: JobContext) -> Outcome:
+    up = ctx.upload
+    d, k = up.data, up.units.length_to_mm
+    ids = [s.id for s in d.stations]
+    lengths = readings(d.lengths, k)
+    absolute = readings(d.absolute, k) if d.absolute is not None else None
+    sigma = np.array([(s.sigma or d.sigma) * k for s in d.stations])
+    nominal = None
+    if all(s.nominal is not None for s in d.stations):
+        nominal = np.array([s.nominal for s in d.stations], float) * k
+    o = d.options
+    options = SelfCalOptions(datum=o.datum, robust=o.robust, reject_outliers=o.reject_outliers,
+                             alpha=o.alpha, monte_carlo_trials=o.monte_carlo_trials,
+                             max_iterations=o.max_iterations, seed=o.seed)
+    res = self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, options=options)
+    result = {**res.to_dict(), "station_ids": ids, "units": UNITS}
+    if not res.converged:
+        raise ConvergenceError(f"self-calibration did not converge: {res.message}",
+                               field="data.lengths")
+    calib = res.calibration.to_dict()
+    covariance = np.asarray(calib.pop("covariance"), float)
+    calib["station_ids"] = ids
+    gt = result["global_test"]
+    stats = {"max_standardised_residual": result.get("max_standardised_residual"),
+             "n_rejected": len(result.get("rejected") or []),
+             "n_observations": result.get("n_observations"),
+             "global_test_passed": gt["passed"]}
+    new = NewCalibration(
+        kind="multilateration.selfcal", parameters=calib, parameter_names=calib["parameter_names"],
+        covariance=covariance, datum=calib["datum"], variance_factor=result["variance_factor"],
+        dof=result["dof"], residual_stats=stats,
+        solver={"name": "metrology.multilateration.self_calibrate",
+                "settings": o.model_dump(), "sigma_mm": sigma.tolist()},
+    )
+    summary = {"converged": True, "variance_factor": result["variance_factor"],
+               "dof": result["dof"], "global_test_passed": gt["passed"], **stats,
+               "iterations": result["iterations"]}
+    return Outcome(result=result, summary=summary, calibration=new)
+
+
+def _calibration(ctx: JobContext) -> MultilaterationCalibration:
+    c = ctx.calibration
+    return MultilaterationCalibration.from_dict({**c["parameters"],
+                                                 "covariance": c["covariance"]})
+
+
+def run_measure(ctx: JobContext) -> Outcome:
+    up = ctx.upload
+    d, k = up.data, up.units.length_to_mm
+    calib = _calibration(ctx)
+    cal_ids = ctx.calibration["parameters"]["station_ids"]
+    unknown = [s for s in d.station_ids if s not in cal_ids]
+    if unknown:
+        raise DataError(f"stations {unknown} are not in calibration version "
+                        f"{ctx.calibration['number']}", field="data.station_ids")
+    lengths_in = readings(d.lengths, k)
+    lengths = np.full((lengths_in.shape[0], len(cal_ids)), np.nan)
+    for col, sid in enumerate(d.station_ids):
+        lengths[:, cal_ids.index(sid)] = lengths_in[:, col]
+    res = trilaterate(calib, lengths, d.sigma * k)
+    result = {**res.to_dict(), "station_ids": cal_ids, "point_ids": d.point_ids, "units": UNITS,
+              "calibration_version": {"id": ctx.calibration["id"],
+                                      "number": ctx.calibration["number"]}}
+    if d.reference_points:
+        result["reference_checks"] = reference_checks(res.points, res.covariance,
+                                                      d.reference_points, k, d.point_ids)
+    ok = np.asarray(res.ok, bool)
+    summary = {"points": int(ok.size), "points_ok": int(ok.sum()),
+               "calibration_version": result["calibration_version"],
+               "max_pdop": float(np.nanmax(np.where(ok, res.pdop, np.nan))) if ok.any() else None}
+    return Outcome(result=result, summary=summary)
+
+
+def run_plan(ctx: JobContext) -> Outcome:
+    up = ctx.upload
+    d, k = up.data, up.units.length_to_mm
+    stations = np.array([s.nominal for s in d.stations], float) * k
+    targets = np.array(d.targets, float) * k
+    volume = None
+    if d.volume is not None:
+        volume = {"min": (np.array(d.volume.min) * k).tolist(),
+                  "max": (np.array(d.volume.max) * k).tolist(), "step": d.volume.step * k}
+    res = plan_layout(stations, targets, d.sigma * k, datum=d.datum, volume=volume,
+                      pdop_threshold=d.pdop_threshold)
+    result = {**res.to_dict(), "station_ids": [s.id for s in d.stations], "units": UNITS}
+    summary = {"sum_of_variances": result.get("sum_of_variances"),
+               "max_parameter_sigma": max(result.get("parameter_sigmas") or [0.0])}
+    return Outcome(result=result, summary=summary)
+
+
+RUNNERS = {"multilateration.selfcal": run_selfcal, "multilateration.measure": run_measure,
+           "multilateration.plan": run_plan}

@@ -1,0 +1,3 @@
+"""wMPS job runners (filled in with the wMPS engine)."""
+
+RUNNERS: dict = {}

@@ -1,0 +1,58 @@
+"""Celery application (distributed mode). Settings chosen so that no accepted job is lost:
+
+* ``task_acks_late`` + ``task_reject_on_worker_lost``: a message is acknowledged only after
+  the task returns; a worker killed mid-task leaves it to be redelivered;
+* ``worker_prefetch_multiplier=1``: a worker holds one message at a time;
+* ``visibility_timeout`` above the longest job's time limit, so Redis does not redeliver a
+  message that is still being worked on;
+* no result backend: results live in the database with the job row.
+
+Start a worker: ``celery -A workers.celery_app worker --concurrency 2``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from celery import Celery
+from celery.signals import worker_process_init
+
+from service.settings import get_settings
+
+
+def make_celery() -> Celery:
+    s = get_settings()
+    app = Celery("lvmcal", broker=s.broker_url or "redis://127.0.0.1:6379/0",
+                 include=["workers.tasks"])
+    app.conf.update(
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_ignore_result=True,
+        result_backend=None,
+        task_time_limit=s.job_time_limit_s + 30,
+        task_soft_time_limit=s.job_time_limit_s,
+        broker_transport_options={"visibility_timeout": int(2 * s.job_time_limit_s + 300)},
+        broker_connection_retry_on_startup=True,
+        task_default_queue="lvmcal",
+        worker_hijack_root_logger=False,
+        task_serializer="json",
+        accept_content=["json"],
+    )
+    return app
+
+
+@lru_cache
+def get_celery() -> Celery:
+    return make_celery()
+
+
+app = get_celery()
+
+
+@worker_process_init.connect
+def _fresh_engine(**_kwargs) -> None:
+    """Forked pool processes must not reuse the parent's database connections."""
+    from service.db.engine import reset_engine
+
+    reset_engine()

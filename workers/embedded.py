@@ -1,0 +1,76 @@
+"""The embedded job runner: polls the jobs table, needs no broker.
+
+Several runners (processes, machines sharing the database) can poll at once: a job is
+claimed by a conditional update, so each runs exactly once. The time limit is enforced
+with SIGALRM; SIGTERM lets the current job finish, then the runner exits.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import time
+from contextlib import contextmanager
+
+from service.db.engine import unit_of_work
+from service.settings import get_settings
+from service.usecases.jobs import JobTimeout, claimable_job_ids, execute_job
+
+log = logging.getLogger(__name__)
+
+
+@contextmanager
+def time_limit(seconds: float):
+    """Raise JobTimeout in the main thread after ``seconds``."""
+
+    def _expire(_sig, _frame):
+        raise JobTimeout(f"time limit of {seconds:g} s exceeded")
+
+    old = signal.signal(signal.SIGALRM, _expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+class EmbeddedRunner:
+    def __init__(self, name: str | None = None):
+        self.name = name or f"embedded:{socket.gethostname()}:{os.getpid()}"
+        self.stopping = False
+
+    def _on_term(self, _sig, _frame) -> None:
+        log.info("runner %s stopping after the current job", self.name)
+        self.stopping = True
+
+    def run_once(self) -> int:
+        """Try every claimable job once; returns how many this runner executed."""
+        with unit_of_work() as db:
+            ids = claimable_job_ids(db)
+        done = 0
+        limit = get_settings().job_time_limit_s
+        for job_id in ids:
+            if self.stopping:
+                break
+            with time_limit(limit):
+                outcome = execute_job(job_id, self.name)
+            if outcome != "skipped":
+                log.info("job %s: %s", job_id, outcome)
+                done += 1
+        return done
+
+    def run_forever(self) -> None:
+        signal.signal(signal.SIGTERM, self._on_term)
+        signal.signal(signal.SIGINT, self._on_term)
+        idle = get_settings().poll_interval_s
+        log.info("embedded runner %s polling %s", self.name, get_settings().sqlalchemy_url)
+        while not self.stopping:
+            try:
+                if not self.run_once():
+                    time.sleep(idle)
+            except Exception:
+                log.exception("runner pass failed; retrying")
+                time.sleep(1.0)

@@ -22,6 +22,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import Mapped, deferred, mapped_column
@@ -185,6 +186,7 @@ class CalibrationVersion(Base):
     activated_by: Mapped[str | None] = mapped_column(String(200))
     activated_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     status_changed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    status_changed_by: Mapped[str | None] = mapped_column(String(200))
     status_reason: Mapped[str | None] = mapped_column(Text)
 
     __table_args__ = (
@@ -193,6 +195,9 @@ class CalibrationVersion(Base):
             "status IN ('candidate', 'approved', 'active', 'superseded', 'rejected', 'retired')",
             name="status",
         ),
+        # At most one active version per network, enforced by the database itself.
+        Index("uq_calibration_versions_one_active", "network_id", unique=True,
+              sqlite_where=text("status = 'active'"), postgresql_where=text("status = 'active'")),
     )
 
 

@@ -1,7 +1,19 @@
-"""Creating calibration versions: numbered per network without gaps or duplicates.
+"""Creating and reading calibration versions: numbered per network without gaps or duplicates.
 
 The number is taken under a row lock of the network (``SELECT ... FOR UPDATE``; SQLite
-serialises writers anyway) and the unique key (network_id, number) is the backstop.
+serialises writers anyway, its transactions start with ``BEGIN IMMEDIATE``) and the unique
+key (network_id, number) is the backstop. A version's calibration content never changes
+after creation (the database refuses it, migration 0002); only its life-cycle columns move
+(see :mod:`service.registry.lifecycle`).
+
+Two hashes identify a version:
+
+* ``content_sha256`` -- SHA-256 of the canonical JSON of everything the calibration *is*
+  (parameters, covariance hash, datum, statistics, inputs and solver provenance, network,
+  number, creator). Fixed at creation; :func:`verify_content` recomputes it.
+* :func:`state_hash` -- SHA-256 of ``"<content_sha256>:<status>"``: the version *in its
+  life-cycle state*. Audit events of transitions carry it as before / after hash; it is the
+  HTTP ETag of a version's representation.
 """
 
 from __future__ import annotations
@@ -12,13 +24,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy import Select, select
+from sqlalchemy.orm import Session, undefer
 
 import metrology
 from service.audit import append_event
 from service.db.models import CalibrationVersion, Network
 from service.registry.arrays import pack, unpack
+from service.usecases.errors import NotFound
 
 
 @dataclass(frozen=True)
@@ -36,37 +49,145 @@ class NewCalibration:
     solver: dict[str, Any] = field(default_factory=dict)
 
 
-def content_hash(parameters: dict, covariance_sha256: str, datum: dict, inputs: list) -> str:
-    body = json.dumps({"parameters": parameters, "covariance_sha256": covariance_sha256,
-                       "datum": datum, "inputs": inputs}, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(body.encode()).hexdigest()
+def _canonical(body: dict[str, Any]) -> str:
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def content_hash(parameters: dict, covariance_sha256: str, datum: dict, inputs: list,
+                 **provenance: Any) -> str:
+    """SHA-256 of the canonical JSON of a version's content.
+
+    ``provenance`` adds the remaining immutable fields (network_id, number, kind,
+    parameter_names, variance_factor, dof, residual_stats, solver, job_id, created_by).
+    """
+    body = {"parameters": parameters, "covariance_sha256": covariance_sha256,
+            "datum": datum, "inputs": inputs, **provenance}
+    return hashlib.sha256(_canonical(body).encode()).hexdigest()
+
+
+def _provenance(v: CalibrationVersion) -> dict[str, Any]:
+    return {"network_id": v.network_id, "number": v.number, "kind": v.kind,
+            "parameter_names": v.parameter_names, "variance_factor": v.variance_factor,
+            "dof": v.dof, "residual_stats": v.residual_stats, "solver": v.solver,
+            "job_id": v.job_id, "created_by": v.created_by}
+
+
+def state_hash(version: CalibrationVersion, status: str | None = None) -> str:
+    """SHA-256 of ``"<content_sha256>:<status>"`` (the version's current or given status)."""
+    return hashlib.sha256(
+        f"{version.content_sha256}:{status or version.status}".encode()).hexdigest()
 
 
 def create_version(db: Session, *, network_id: str, job_id: str, calib: NewCalibration,
                    inputs: list[dict], actor: str) -> CalibrationVersion:
-    """Insert the next version (status candidate) of ``network_id`` and audit it."""
+    """Insert the next version (status candidate) of ``network_id`` and audit it.
+
+    Runs in the caller's transaction; the network row stays locked until it commits, so
+    concurrent calibrations of one network are numbered 1, 2, 3 ... in commit order.
+    """
     net = db.execute(select(Network).where(Network.id == network_id).with_for_update()
-                     ).scalar_one()
+                     ).scalar_one_or_none()
+    if net is None:
+        raise NotFound(f"network {network_id!r} not found")
     net.last_version += 1
     raw, shape, dtype, cov_sha = pack(calib.covariance)
     solver = {"software": "lvmcal", "version": metrology.__version__, **calib.solver}
     version = CalibrationVersion(
         network_id=network_id, number=net.last_version, status="candidate", kind=calib.kind,
-        job_id=job_id, parameters=calib.parameters, parameter_names=calib.parameter_names,
+        job_id=job_id, parameters=calib.parameters, parameter_names=list(calib.parameter_names),
         datum=calib.datum, variance_factor=calib.variance_factor, dof=calib.dof,
         residual_stats=calib.residual_stats, covariance=raw, covariance_shape=shape,
         covariance_dtype=dtype, covariance_sha256=cov_sha, inputs=inputs, solver=solver,
-        content_sha256=content_hash(calib.parameters, cov_sha, calib.datum, inputs),
         created_by=actor,
     )
+    version.content_sha256 = content_hash(calib.parameters, cov_sha, calib.datum, inputs,
+                                          **_provenance(version))
     db.add(version)
     db.flush()
     append_event(db, actor=actor, action="version.created", subject_type="calibration_version",
-                 subject_id=version.id, network_id=network_id, after_sha256=version.content_sha256,
-                 details={"number": version.number, "job_id": job_id, "kind": calib.kind})
+                 subject_id=version.id, network_id=network_id, after_sha256=state_hash(version),
+                 details={"number": version.number, "job_id": job_id, "kind": calib.kind,
+                          "content_sha256": version.content_sha256})
     return version
 
 
 def load_covariance(version: CalibrationVersion) -> np.ndarray:
+    """The version's covariance matrix (loads the deferred column; verifies its SHA-256)."""
     return unpack(version.covariance, version.covariance_shape, version.covariance_dtype,
                   version.covariance_sha256)
+
+
+def verify_content(version: CalibrationVersion) -> list[str]:
+    """Problems found recomputing the version's hashes from its stored columns (empty = ok)."""
+    problems = []
+    if hashlib.sha256(version.covariance).hexdigest() != version.covariance_sha256:
+        problems.append("stored covariance does not match covariance_sha256")
+    expected = content_hash(version.parameters, version.covariance_sha256, version.datum,
+                            version.inputs, **_provenance(version))
+    if expected != version.content_sha256:
+        problems.append("stored content does not match content_sha256")
+    return problems
+
+
+# ---------------------------------------------------------------------------- queries
+def _by_network(network_id: str) -> Select:
+    return select(CalibrationVersion).where(CalibrationVersion.network_id == network_id)
+
+
+def get_version(db: Session, network_id: str, number: int, *, covariance: bool = False,
+                for_update: bool = False) -> CalibrationVersion:
+    """Version ``number`` of ``network_id`` (404 if absent); the covariance only if asked."""
+    stmt = _by_network(network_id).where(CalibrationVersion.number == number)
+    if covariance:
+        stmt = stmt.options(undefer(CalibrationVersion.covariance))
+    if for_update:
+        stmt = stmt.with_for_update()
+    v = db.execute(stmt).scalar_one_or_none()
+    if v is None:
+        _require_network(db, network_id)
+        raise NotFound(f"network {network_id!r} has no calibration version {number}")
+    return v
+
+
+def get_active(db: Session, network_id: str) -> CalibrationVersion:
+    """The network's active version (404 when none is active)."""
+    v = db.execute(_by_network(network_id).where(CalibrationVersion.status == "active")
+                   ).scalar_one_or_none()
+    if v is None:
+        _require_network(db, network_id)
+        raise NotFound(f"network {network_id!r} has no active calibration version",
+                       reason="no_active_version")
+    return v
+
+
+def list_versions(db: Session, network_id: str, *, status: str | None = None,
+                  kind: str | None = None, limit: int = 50,
+                  after: int | None = None) -> list[CalibrationVersion]:
+    """Versions by ascending number, after cursor ``after`` (a version number)."""
+    _require_network(db, network_id)
+    stmt = _by_network(network_id).order_by(CalibrationVersion.number).limit(limit)
+    if status:
+        stmt = stmt.where(CalibrationVersion.status == status)
+    if kind:
+        stmt = stmt.where(CalibrationVersion.kind == kind)
+    if after is not None:
+        stmt = stmt.where(CalibrationVersion.number > after)
+    return list(db.execute(stmt).scalars())
+
+
+def versions_with_covariance(db: Session, network_id: str,
+                             statuses: list[str] | None = None) -> list[CalibrationVersion]:
+    """All versions of a network by number, covariances loaded (for drift timelines)."""
+    _require_network(db, network_id)
+    stmt = (_by_network(network_id).options(undefer(CalibrationVersion.covariance))
+            .order_by(CalibrationVersion.number))
+    if statuses:
+        stmt = stmt.where(CalibrationVersion.status.in_(statuses))
+    return list(db.execute(stmt).scalars())
+
+
+def _require_network(db: Session, network_id: str) -> Network:
+    net = db.get(Network, network_id)
+    if net is None:
+        raise NotFound(f"network {network_id!r} not found")
+    return net

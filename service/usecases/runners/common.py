@@ -31,3 +31,25 @@ def reference_checks(points: np.ndarray, covariances: np.ndarray, refs, scale: f
                     "error": e.tolist(), "error_norm": norm, "expanded_uncertainty": k * u_dir,
                     "en": norm / (k * u_dir) if u_dir > 0 else None})
     return out
+
+
+def wire_fields(mapping: dict[str, str]):
+    """Decorator: rename the engine's ``field`` of a MetrologyError to the upload's path."""
+    import functools
+
+    from metrology.errors import MetrologyError
+
+    def deco(fn):
+        @functools.wraps(fn)
+        def run(ctx):
+            try:
+                return fn(ctx)
+            except MetrologyError as exc:
+                if exc.field:
+                    head = exc.field.split("[")[0].split(".")[0]
+                    if head in mapping:
+                        exc.field = mapping[head] + exc.field[len(head):]
+                raise
+        return run
+
+    return deco

@@ -4,21 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from metrology import multilateration as ml
 from metrology.errors import ConvergenceError, DataError
-from metrology.multilateration import (
-    MultilaterationCalibration,
-    SelfCalOptions,
-    plan_layout,
-    self_calibrate,
-    trilaterate,
-)
 from service.registry.versions import NewCalibration
 from service.usecases.compute import JobContext, Outcome
-from service.usecases.runners.common import readings, reference_checks
+from service.usecases.runners.common import readings, reference_checks, wire_fields
 
 UNITS = {"length": "mm", "angle": "rad"}
+_SELFCAL_FIELDS = {"lengths": "data.lengths", "absolute": "data.absolute", "sigma": "data.sigma",
+                   "nominal": "data.stations[].nominal", "stations": "data.stations"}
+_MEASURE_FIELDS = {"lengths": "data.lengths", "sigma": "data.sigma"}
+_PLAN_FIELDS = {"stations": "data.stations[].nominal", "targets": "data.targets",
+                "sigma": "data.sigma", "volume": "data.volume"}
 
 
+@wire_fields(_SELFCAL_FIELDS)
 def run_selfcal(ctx: JobContext) -> Outcome:
     up = ctx.upload
     d, k = up.data, up.units.length_to_mm
@@ -30,10 +30,10 @@ def run_selfcal(ctx: JobContext) -> Outcome:
     if all(s.nominal is not None for s in d.stations):
         nominal = np.array([s.nominal for s in d.stations], float) * k
     o = d.options
-    options = SelfCalOptions(datum=o.datum, robust=o.robust, reject_outliers=o.reject_outliers,
+    options = ml.SelfCalOptions(datum=o.datum, robust=o.robust, reject_outliers=o.reject_outliers,
                              alpha=o.alpha, monte_carlo_trials=o.monte_carlo_trials,
                              max_iterations=o.max_iterations, seed=o.seed)
-    res = self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, options=options)
+    res = ml.self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, options=options)
     result = {**res.to_dict(), "station_ids": ids, "units": UNITS}
     if not res.converged:
         raise ConvergenceError(f"self-calibration did not converge: {res.message}",
@@ -59,12 +59,13 @@ def run_selfcal(ctx: JobContext) -> Outcome:
     return Outcome(result=result, summary=summary, calibration=new)
 
 
-def _calibration(ctx: JobContext) -> MultilaterationCalibration:
+def _calibration(ctx: JobContext) -> ml.MultilaterationCalibration:
     c = ctx.calibration
-    return MultilaterationCalibration.from_dict({**c["parameters"],
+    return ml.MultilaterationCalibration.from_dict({**c["parameters"],
                                                  "covariance": c["covariance"]})
 
 
+@wire_fields(_MEASURE_FIELDS)
 def run_measure(ctx: JobContext) -> Outcome:
     up = ctx.upload
     d, k = up.data, up.units.length_to_mm
@@ -78,7 +79,7 @@ def run_measure(ctx: JobContext) -> Outcome:
     lengths = np.full((lengths_in.shape[0], len(cal_ids)), np.nan)
     for col, sid in enumerate(d.station_ids):
         lengths[:, cal_ids.index(sid)] = lengths_in[:, col]
-    res = trilaterate(calib, lengths, d.sigma * k)
+    res = ml.trilaterate(calib, lengths, d.sigma * k)
     result = {**res.to_dict(), "station_ids": cal_ids, "point_ids": d.point_ids, "units": UNITS,
               "calibration_version": {"id": ctx.calibration["id"],
                                       "number": ctx.calibration["number"]}}
@@ -92,6 +93,7 @@ def run_measure(ctx: JobContext) -> Outcome:
     return Outcome(result=result, summary=summary)
 
 
+@wire_fields(_PLAN_FIELDS)
 def run_plan(ctx: JobContext) -> Outcome:
     up = ctx.upload
     d, k = up.data, up.units.length_to_mm
@@ -101,7 +103,7 @@ def run_plan(ctx: JobContext) -> Outcome:
     if d.volume is not None:
         volume = {"min": (np.array(d.volume.min) * k).tolist(),
                   "max": (np.array(d.volume.max) * k).tolist(), "step": d.volume.step * k}
-    res = plan_layout(stations, targets, d.sigma * k, datum=d.datum, volume=volume,
+    res = ml.plan_layout(stations, targets, d.sigma * k, datum=d.datum, volume=volume,
                       pdop_threshold=d.pdop_threshold)
     result = {**res.to_dict(), "station_ids": [s.id for s in d.stations], "units": UNITS}
     summary = {"sum_of_variances": result.get("sum_of_variances"),

@@ -1,0 +1,72 @@
+# Distributed deployment: API, scalable Celery workers, PostgreSQL, Redis, a migration step.
+#   docker compose up -d --scale worker=4
+# The commands are the same ones the tests use (lvmcal migrate / api, celery ... worker).
+x-app: &app
+  build: .
+  image: lvmcal:latest
+  environment:
+    LVMCAL_DATABASE_URL: postgresql+psycopg://lvmcal:lvmcal@postgres:5432/lvmcal
+    LVMCAL_BROKER_URL: redis://redis:6379/0
+    LVMCAL_JOB_TIME_LIMIT_S: "600"
+  restart: unless-stopped
+
+services:
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: lvmcal
+      POSTGRES_PASSWORD: lvmcal
+      POSTGRES_DB: lvmcal
+    volumes: ["pgdata:/var/lib/postgresql/data"]
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U lvmcal -d lvmcal"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  redis:
+    image: redis:7
+    command: ["redis-server", "--appendonly", "yes", "--maxmemory-policy", "noeviction"]
+    volumes: ["redisdata:/data"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  migrate:
+    <<: *app
+    command: ["lvmcal", "migrate"]
+    restart: "no"
+    depends_on:
+      postgres: {condition: service_healthy}
+
+  api:
+    <<: *app
+    command: ["lvmcal", "api", "--host", "0.0.0.0", "--port", "8000"]
+    ports: ["8000:8000"]
+    depends_on:
+      migrate: {condition: service_completed_successfully}
+      redis: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/v1/health/ready').status != 200)"]
+      interval: 10s
+      timeout: 5s
+      retries: 10
+
+  worker:
+    <<: *app
+    command: ["celery", "-A", "workers.celery_app", "worker", "--loglevel", "INFO",
+              "--concurrency", "2", "-Q", "lvmcal"]
+    depends_on:
+      migrate: {condition: service_completed_successfully}
+      redis: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A workers.celery_app inspect ping -d celery@$$HOSTNAME"]
+      interval: 30s
+      timeout: 10s
+      retries: 5
+
+volumes:
+  pgdata:
+  redisdata:

@@ -1,0 +1,42 @@
+"""Print a simulated multilateration self-calibration session (JSON) for NETWORK_ID.
+
+The paper's nominal 4-station layout, 20 targets uniform in [0,3000]x[0,3000]x[500,3500] mm,
+length noise sigma = 0.001 mm, nominal positions perturbed by up to 200 mm as start values.
+
+    python examples/make_selfcal_session.py cell-7 > session.json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+STATIONS = np.array([[0.0, 0.0, 0.0], [3000.0, 0.0, 0.0], [1500.0, 2598.076, 0.0],
+                     [1500.0, 866.025, -1224.745]])
+
+
+def main(network_id: str, seed: int = 0, m: int = 20, sigma: float = 0.001) -> dict:
+    rng = np.random.default_rng(seed)
+    pts = np.array([0, 0, 500.0]) + np.array([3000, 3000, 3000.0]) * rng.random((m + 1, 3))
+    d = np.linalg.norm(pts[:, None] - STATIONS[None], axis=2)
+    lengths = d[1:] - d[0] + rng.normal(0, sigma, (m, 4))
+    start = STATIONS + rng.uniform(-200, 200, STATIONS.shape)
+    return {
+        "network_id": network_id, "kind": "multilateration.selfcal",
+        "measured_at": "2026-12-01T08:00:00Z", "operator": "example",
+        "units": {"length": "mm", "angle": "rad"},
+        "instruments": [{"id": f"B{i + 1}", "serial": f"LTI-{1000 + i}"} for i in range(4)],
+        "data": {
+            "stations": [{"id": f"B{i + 1}", "nominal": [round(v, 3) for v in start[i]]}
+                         for i in range(4)],
+            "lengths": lengths.round(6).tolist(),
+            "sigma": sigma,
+            "options": {"datum": "321", "monte_carlo_trials": 200},
+        },
+    }
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(sys.argv[1] if len(sys.argv) > 1 else "cell-7"), indent=1))

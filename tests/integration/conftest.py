@@ -1,0 +1,81 @@
+"""Live fixtures: real worker processes (embedded runner, or Celery when a broker is given)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable
+
+import pytest
+
+from service.settings import get_settings
+from tests.conftest import BROKER_URL, ROOT
+
+
+@pytest.fixture
+def live_env(env, monkeypatch) -> dict[str, str]:
+    """``env`` plus the broker in distributed mode (the in-test API then publishes to it)."""
+    values = dict(env)
+    if BROKER_URL:
+        import redis
+
+        redis.Redis.from_url(BROKER_URL).flushdb()
+        values["LVMCAL_BROKER_URL"] = BROKER_URL
+        monkeypatch.setenv("LVMCAL_BROKER_URL", BROKER_URL)
+        get_settings.cache_clear()
+        from workers.celery_app import get_celery
+
+        get_celery.cache_clear()
+    yield values
+    if BROKER_URL:
+        from workers.celery_app import get_celery
+
+        get_celery.cache_clear()
+
+
+def worker_command() -> list[str]:
+    if BROKER_URL:
+        return [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
+                "--pool", "solo", "--loglevel", "INFO", "--without-gossip", "--without-mingle",
+                "--without-heartbeat", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"]
+    return [sys.executable, "-m", "service.cli", "worker"]
+
+
+@pytest.fixture
+def start_worker(live_env, tmp_path) -> Callable[..., subprocess.Popen]:
+    """Start a worker process with the test's settings (plus ``extra`` variables)."""
+    procs: list[subprocess.Popen] = []
+
+    def start(**extra: str) -> subprocess.Popen:
+        env = {**os.environ, **live_env, **extra}
+        log = open(tmp_path / f"worker-{len(procs)}.log", "wb")
+        p = subprocess.Popen(worker_command(), env=env, cwd=ROOT, stdout=log,
+                             stderr=subprocess.STDOUT)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    for f in sorted(tmp_path.glob("worker-*.log")):
+        sys.stderr.write(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}\n")
+
+
+def wait_for(predicate: Callable[[], object], timeout: float = 60, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

@@ -40,7 +40,7 @@ def live_env(env, monkeypatch) -> dict[str, str]:
 def worker_command() -> list[str]:
     if BROKER_URL:
         return [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
-                "--pool", "solo", "--loglevel", "INFO", "--without-gossip", "--without-mingle",
+                "--pool", "prefork", "--concurrency", "1", "--loglevel", "INFO", "--without-gossip", "--without-mingle",
                 "--without-heartbeat", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"]
     return [sys.executable, "-m", "service.cli", "worker"]
 
@@ -54,7 +54,7 @@ def start_worker(live_env, tmp_path) -> Callable[..., subprocess.Popen]:
         env = {**os.environ, **live_env, **extra}
         log = open(tmp_path / f"worker-{len(procs)}.log", "wb")
         p = subprocess.Popen(worker_command(), env=env, cwd=ROOT, stdout=log,
-                             stderr=subprocess.STDOUT)
+                             stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(p)
         return p
 
@@ -69,6 +69,12 @@ def start_worker(live_env, tmp_path) -> Callable[..., subprocess.Popen]:
             p.kill()
     for f in sorted(tmp_path.glob("worker-*.log")):
         sys.stderr.write(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}\n")
+
+
+def kill_hard(p: subprocess.Popen) -> None:
+    """SIGKILL the worker and its pool children at once, as a machine dying would."""
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait(10)
 
 
 def wait_for(predicate: Callable[[], object], timeout: float = 60, what: str = "condition"):

@@ -13,7 +13,7 @@ from sqlalchemy import func, select
 from service.api.app import create_app
 from service.db.engine import unit_of_work
 from service.db.models import AuditEvent, CalibrationVersion, JobResult
-from tests.integration.conftest import wait_for
+from tests.integration.conftest import kill_hard, wait_for
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
 
 SIGMA = 0.001  # mm
@@ -90,8 +90,7 @@ def test_worker_killed_mid_job_is_finished_by_the_next_exactly_once(live_env, st
         import time
 
         time.sleep(1.0)  # inside the job: solved, not yet stored
-        doomed.kill()  # SIGKILL
-        doomed.wait(10)
+        kill_hard(doomed)  # SIGKILL
         start_worker()
         job = wait_for(_finished(client, job_id), 90, "the second worker to finish the job")
     assert job["status"] == "succeeded", job
@@ -104,3 +103,14 @@ def test_worker_killed_mid_job_is_finished_by_the_next_exactly_once(live_env, st
             AuditEvent.subject_id == job_id)).scalars())
     assert (n_results, n_versions) == (1, 1)
     assert actions.count("job.started") == 2 and actions.count("job.succeeded") == 1
+
+
+def test_job_over_its_time_limit_fails_with_reason(live_env, start_worker):
+    start_worker(LVMCAL_FAILPOINT_SLEEP_BEFORE_STORE_S="20", LVMCAL_JOB_TIME_LIMIT_S="2")
+    with TestClient(create_app()) as client:
+        net = _network(client)
+        _, _, body = _session(net, seed=8)
+        job_id = client.post("/v1/sessions", json=body).json()["job"]["id"]
+        job = wait_for(_finished(client, job_id), 60, "the job to time out")
+    assert job["status"] == "failed" and job["error"]["reason"] == "time_limit", job
+    assert job["attempts"] == 1

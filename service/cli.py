@@ -69,15 +69,22 @@ def _worker(_args) -> int:
     return 0
 
 
-def _audit_verify(_args) -> int:
+def _audit_verify(args) -> int:
     from service.audit import verify_chain
     from service.db.engine import unit_of_work
 
     with unit_of_work() as db:
         res = verify_chain(db)
-    print(json.dumps({"valid": res.valid, "events": res.events, "head_hash": res.head_hash,
-                      "problems": res.problems}, indent=2))
-    return 0 if res.valid else 1
+        out = {"valid": res.valid, "events": res.events, "head_hash": res.head_hash,
+               "problems": list(res.problems)}
+        if getattr(args, "versions", False):
+            from service.registry.versions import verify_all_versions
+
+            out["versions_checked"], problems = verify_all_versions(db)
+            out["problems"] += problems
+            out["valid"] = not out["problems"]
+    print(json.dumps(out, indent=2))
+    return 0 if out["valid"] else 1
 
 
 def _submit(args) -> int:
@@ -119,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
             sp.add_argument("--no-worker", action="store_true")
     sub.add_parser("worker")
     sub.add_parser("migrate")
-    sub.add_parser("audit-verify")
+    sp = sub.add_parser("audit-verify")
+    sp.add_argument("--versions", action="store_true",
+                    help="also re-hash every calibration version's content and covariance")
     sp = sub.add_parser("submit")
     sp.add_argument("file")
     sp.add_argument("--url", default="http://127.0.0.1:8000")

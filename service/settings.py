@@ -37,6 +37,9 @@ class Settings(BaseSettings):
         description='Bearer tokens: {"<token>": {"name": "alice", "roles": ["submitter"]}}. '
         "Empty = open development mode (actor from the X-Actor / X-Roles headers).",
     )
+    reports_pdf: bool = Field(
+        True, description="Render the PDF of QA reports (HTML and JSON are always rendered)."
+    )
     failpoint_sleep_before_store_s: float = Field(
         0.0, description="Fault injection for tests: sleep after solving, before storing."
     )

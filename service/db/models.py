@@ -155,7 +155,13 @@ class Artifact(Base):
 
 
 class CalibrationVersion(Base):
-    """An immutable calibration record, numbered 1, 2, 3 ... per network."""
+    """An immutable calibration record, numbered 1, 2, 3 ... per network.
+
+    Migration 0002 adds a guard trigger: no DELETE, no change of the content columns or of
+    a recorded approval, status moves only along the life cycle
+    (:mod:`service.registry.lifecycle`), and approved / active / superseded need a reviewer
+    other than ``created_by``. At most one version per network is active (partial index).
+    """
 
     __tablename__ = "calibration_versions"
 

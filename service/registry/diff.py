@@ -194,12 +194,14 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
     common = [k for k in a.blocks if k in b.blocks]
     only_a = [k for k in a.blocks if k not in b.blocks]
     only_b = [k for k in b.blocks if k not in a.blocks]
-    tested = [k for k in common if a.blocks[k].tested and b.blocks[k].tested]
+    # Tested: stations (not per-session points) with at least one estimated component
+    # (datum-fixed coordinates are absent from the parameters or have zero variance).
+    tested = [k for k in common if a.blocks[k].tested and b.blocks[k].tested
+              and _estimated(a, a.blocks[k]) | _estimated(b, b.blocks[k])]
     m = max(len(tested), 1)
     alpha_station = alpha / m if correction == "bonferroni" else alpha
-    n_params = sum(sum(1 for c_a, c_b in zip(a.blocks[k].columns, b.blocks[k].columns,
-                                              strict=True) if c_a is not None or c_b is not None)
-                   for k in tested)
+    n_params = sum(1 for k in tested for j in range(len(a.blocks[k].columns))
+                   if _var(a.blocks[k], a, j) + _var(b.blocks[k], b, j) > _TINY)
     alpha_param = alpha / max(n_params, 1) if correction == "bonferroni" else alpha
     z_crit = float(stats.norm.isf(alpha_param / 2.0))
     notes: list[str] = []
@@ -219,10 +221,10 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
             parameters.append({
                 "station": key, "component": comp, "name": ba.names[j] or bb.names[j],
                 "value_from": _f(ba.values[j]), "value_to": _f(bb.values[j]),
-                "change": _f(d[j]), "u_from": _f(math.sqrt(max(C[j, j] - _var(bb, b, j), 0.0))),
-                "u_to": _f(math.sqrt(_var(bb, b, j))), "u_change": _f(u[j]), "z": _f(z),
+                "change": _f(d[j]), "u_from": math.sqrt(max(_var(ba, a, j), 0.0)),
+                "u_to": math.sqrt(max(_var(bb, b, j), 0.0)), "u_change": _f(u[j]), "z": _f(z),
                 "fixed": u[j] == 0.0,
-                "significant": bool(z is not None and ba.tested and abs(z) > z_crit),
+                "significant": bool(z is not None and key in tested and abs(z) > z_crit),
             })
         fixed_moved = [ba.components[j] for j in range(len(d))
                        if u[j] == 0.0 and abs(d[j]) > datum_tol]
@@ -233,15 +235,15 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
         crit = float(stats.chi2.isf(alpha_station, k)) if k else None
         p = float(stats.chi2.sf(t2, k)) if k else None
         entry: dict[str, Any] = {
-            "station": key, "tested": ba.tested, "components": ba.components,
+            "station": key, "tested": key in tested, "components": ba.components,
             "change": [_f(x) for x in d], "u_change": [_f(x) for x in u],
             "mahalanobis": t2, "dof": k, "p_value": p, "critical_value": crit,
-            "significant": bool(ba.tested and k and t2 > crit),
+            "significant": bool(key in tested and k and t2 > crit),
         }
         if ba.components[-3:] in (["x", "y", "z"], ["T_x", "T_y", "T_z"]):
             entry.update(_distance(d[-3:], C[-3:, -3:]))
         stations.append(entry)
-        if ba.tested:
+        if key in tested:
             joint_d.append(d)
             joint_cols_a.extend(ba.columns)
             joint_cols_b.extend(bb.columns)
@@ -259,8 +261,6 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
     if only_a or only_b:
         notes.append(f"stations only in the first version: {only_a}; only in the second: "
                      f"{only_b}")
-    if (a.datum.get("type"), b.datum.get("type")) != (b.datum.get("type"), a.datum.get("type")):
-        pass
     if a.datum.get("type") != b.datum.get("type"):
         notes.append(f"datum types differ ({a.datum.get('type')} vs {b.datum.get('type')}); "
                      "changes include the datum transformation")
@@ -272,6 +272,10 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
         "drift_detected": bool(flagged), "global_test": global_test,
         "parameters": parameters, "stations": stations, "notes": notes,
     }
+
+
+def _estimated(ex: Extracted, block: Block) -> bool:
+    return any(c is not None and ex.covariance[c, c] > _TINY for c in block.columns)
 
 
 def _var(block: Block, ex: Extracted, j: int) -> float:

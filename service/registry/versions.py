@@ -191,3 +191,24 @@ def _require_network(db: Session, network_id: str) -> Network:
     if net is None:
         raise NotFound(f"network {network_id!r} not found")
     return net
+
+
+def verify_all_versions(db: Session, *, batch: int = 200) -> tuple[int, list[str]]:
+    """(versions checked, problems) re-hashing every stored version's content and covariance.
+
+    The database refuses changes to a version (migration 0002); this detects changes made
+    around that guard (e.g. by a superuser with triggers disabled).
+    """
+    problems: list[str] = []
+    count, last = 0, ""
+    while True:
+        rows = db.execute(select(CalibrationVersion).options(undefer(CalibrationVersion.covariance))
+                          .where(CalibrationVersion.id > last).order_by(CalibrationVersion.id)
+                          .limit(batch)).scalars().all()
+        if not rows:
+            break
+        for v in rows:
+            problems += [f"version {v.network_id} #{v.number}: {p}" for p in verify_content(v)]
+            count, last = count + 1, v.id
+        db.expunge_all()
+    return count, problems[:50]

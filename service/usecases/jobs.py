@@ -33,8 +33,11 @@ from service.usecases.errors import NotFound
 log = logging.getLogger(__name__)
 
 
-class JobTimeout(Exception):
-    """Raised inside a job that exceeded its time limit."""
+class JobTimeout(BaseException):
+    """Raised inside a job that exceeded its time limit.
+
+    A BaseException, so library code with a broad ``except Exception`` cannot swallow it.
+    """
 
 
 @dataclass(frozen=True)
@@ -140,11 +143,15 @@ def execute_job(job_id: str, worker: str,
     if claim is None:
         return "skipped"
     settings = get_settings()
+    t0 = time.monotonic()
     try:
         with Heartbeat(claim):
             outcome = compute_job(job_id)
             if settings.failpoint_sleep_before_store_s:
                 time.sleep(settings.failpoint_sleep_before_store_s)
+        if time.monotonic() - t0 > settings.job_time_limit_s:
+            # backstop: a time-limit signal swallowed by library code still fails the job
+            raise JobTimeout("time limit exceeded")
         with unit_of_work() as db:
             if not _still_owned(db, claim):
                 return "lost"

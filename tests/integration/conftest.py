@@ -40,7 +40,8 @@ def live_env(env, monkeypatch) -> dict[str, str]:
 def worker_command() -> list[str]:
     if BROKER_URL:
         return [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
-                "--pool", "prefork", "--concurrency", "1", "--loglevel", "INFO", "--without-gossip", "--without-mingle",
+                "--pool", "prefork", "--concurrency", "1", "--loglevel", "INFO",
+                "--without-gossip", "--without-mingle",
                 "--without-heartbeat", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"]
     return [sys.executable, "-m", "service.cli", "worker"]
 

@@ -1,0 +1,220 @@
+"""Calibration versions, their life cycle, diffs, drift and the audit log as the API shows them."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from schemas.common import Strict
+
+VersionStatus = Literal["candidate", "approved", "active", "superseded", "rejected", "retired"]
+
+
+class VersionSummary(BaseModel):
+    """A version without its parameters and covariance (list items, transitions)."""
+
+    id: str
+    network_id: str
+    number: int
+    status: VersionStatus
+    kind: str
+    job_id: str | None
+    content_sha256: str = Field(description="SHA-256 of the version's immutable content.")
+    state_sha256: str = Field(
+        description="SHA-256 of '<content_sha256>:<status>'; the ETag and audit before/after.")
+    variance_factor: float | None
+    dof: int | None
+    created_by: str
+    created_at: datetime
+    reviewed_by: str | None = Field(None, description="Approver (never the creator).")
+    reviewed_at: datetime | None = None
+    review_meaning: str | None = Field(None, description="What the approval signature means.")
+    activated_by: str | None = None
+    activated_at: datetime | None = None
+    status_changed_by: str | None = None
+    status_changed_at: datetime | None = None
+    status_reason: str | None = None
+    links: dict[str, str]
+
+
+class CovarianceInfo(BaseModel):
+    shape: list[int]
+    dtype: str = Field(description="numpy dtype string of the stored bytes ('<f8').")
+    sha256: str = Field(description="SHA-256 of the stored little-endian bytes.")
+
+
+class VersionOut(VersionSummary):
+    """A version with everything but the covariance matrix (GET .../covariance has it)."""
+
+    parameters: dict[str, Any]
+    parameter_names: list[str]
+    datum: dict[str, Any]
+    residual_stats: dict[str, Any]
+    inputs: list[dict[str, Any]] = Field(description="Input sessions: session_id and sha256.")
+    solver: dict[str, Any] = Field(description="Solver name, settings, software version.")
+    covariance: CovarianceInfo
+
+
+class VersionList(BaseModel):
+    items: list[VersionSummary]
+    next_cursor: str | None = Field(None, description="Pass as ?cursor= for the next page.")
+
+
+class CovarianceOut(CovarianceInfo):
+    parameter_names: list[str] = Field(description="Row / column order of the matrix.")
+    matrix: list[list[float]]
+
+
+class ApproveBody(Strict):
+    """An approval signature: its meaning is recorded with the approver's name and time."""
+
+    meaning: str = Field(min_length=3, max_length=2000, examples=[
+        "reviewed residuals and uncertainties; approved for production use"])
+
+
+class ReasonBody(Strict):
+    """Why a version is rejected or retired."""
+
+    reason: str = Field(min_length=3, max_length=2000,
+                        examples=["station B3 was bumped during the session"])
+
+
+class ActivateBody(Strict):
+    reason: str | None = Field(None, max_length=2000, examples=["new shift calibration"])
+
+
+class TransitionOut(BaseModel):
+    version: VersionSummary
+    superseded: VersionSummary | None = Field(
+        None, description="Activation: the previously active version, now superseded.")
+
+
+class VersionRef(BaseModel):
+    number: int
+    id: str
+    status: VersionStatus
+    kind: str
+    created_at: datetime
+    content_sha256: str
+    variance_factor: float | None
+    dof: int | None
+
+
+class ParameterChange(BaseModel):
+    station: str
+    component: str
+    name: str | None = Field(description="Parameter name; null when fixed by the datum in both.")
+    value_from: float | None
+    value_to: float | None
+    change: float | None = Field(description="value_to - value_from (rotations: the left "
+                                 "perturbation log(R_to R_from^T), rad).")
+    u_from: float
+    u_to: float
+    u_change: float | None = Field(description="sqrt(var_from + var_to).")
+    z: float | None = Field(description="change / u_change; null for datum-fixed components.")
+    fixed: bool
+    significant: bool
+
+
+class StationChange(BaseModel):
+    station: str
+    tested: bool = Field(description="False for per-session points (home point P0).")
+    components: list[str]
+    change: list[float | None]
+    u_change: list[float | None]
+    mahalanobis: float = Field(description="d^T (C_from + C_to)^-1 d over estimated components.")
+    dof: int
+    p_value: float | None
+    critical_value: float | None
+    significant: bool
+    distance: float | None = None
+    u_distance: float | None = Field(None, description="Standard uncertainty along d.")
+
+
+class GlobalTest(BaseModel):
+    statistic: float
+    dof: int
+    critical_value: float
+    p_value: float
+    alpha: float
+    significant: bool
+
+
+class DiffOut(BaseModel):
+    network_id: str
+    from_: VersionRef = Field(alias="from")
+    to: VersionRef
+    alpha: float
+    correction: Literal["bonferroni", "none"]
+    alpha_per_station: float
+    alpha_per_parameter: float
+    z_critical: float
+    stations_tested: int
+    flagged_stations: list[str]
+    drift_detected: bool
+    global_test: GlobalTest | None
+    parameters: list[ParameterChange]
+    stations: list[StationChange]
+    notes: list[str]
+
+    model_config = {"populate_by_name": True}
+
+
+class DriftPoint(BaseModel):
+    number: int
+    status: VersionStatus
+    created_at: datetime
+    change: list[float | None]
+    u_change: list[float | None]
+    distance: float | None
+    u_distance: float | None
+    mahalanobis: float
+    dof: int
+    p_value: float | None
+    significant: bool
+
+
+class StationDrift(BaseModel):
+    station: str
+    points: list[DriftPoint]
+    drift_detected: bool
+
+
+class DriftOut(BaseModel):
+    network_id: str
+    alpha: float
+    correction: Literal["bonferroni", "none"]
+    reference: VersionRef | None = Field(description="The first version: changes are from it.")
+    versions: list[VersionRef]
+    stations: list[StationDrift]
+
+
+class AuditEventOut(BaseModel):
+    seq: int
+    at: datetime
+    actor: str
+    action: str
+    subject_type: str
+    subject_id: str
+    network_id: str | None
+    before_sha256: str | None
+    after_sha256: str | None
+    details: dict[str, Any]
+    prev_hash: str
+    hash: str
+
+
+class AuditEventList(BaseModel):
+    items: list[AuditEventOut]
+    next_cursor: str | None = None
+
+
+class AuditVerification(BaseModel):
+    valid: bool
+    events: int
+    head_hash: str
+    problems: list[str]
+    versions_checked: int | None = Field(
+        None, description="With ?versions=true: calibration versions re-hashed.")

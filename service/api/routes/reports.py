@@ -1,0 +1,173 @@
+"""QA report downloads of jobs and calibration versions (stored artifacts only).
+
+Reports are rendered in the worker; these routes never render. ``.../report`` negotiates on
+``Accept`` (application/json, text/html, application/pdf; JSON when anything goes);
+``.../report.json|.html|.pdf`` name the format explicitly. A missing report is a 404 problem,
+a job that has not finished a 409 problem.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Literal
+
+from fastapi import APIRouter, Depends, Request, Response
+from sqlalchemy import select
+from sqlalchemy.orm import Session, undefer
+
+from service.api.deps import db_session
+from service.api.problems import TYPE_BASE, problem
+from service.db.models import Artifact, CalibrationVersion, JobResult
+from service.usecases import jobs as jobs_uc
+
+router = APIRouter(tags=["reports"])
+
+Fmt = Literal["json", "html", "pdf"]
+MEDIA = {"json": "application/json", "html": "text/html; charset=utf-8",
+         "pdf": "application/pdf"}
+_BY_TYPE = {"application/json": "json", "text/html": "html", "application/pdf": "pdf"}
+_RESPONSES = {
+    200: {"description": "The report", "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/Report"}},
+        "text/html": {"schema": {"type": "string"}},
+        "application/pdf": {"schema": {"type": "string", "format": "binary"}}}},
+    404: {"description": "No such job / version, or its report was not rendered"},
+    406: {"description": "None of the accepted media types is available"},
+    409: {"description": "The job has not succeeded (yet)"},
+}
+
+
+def negotiate(accept: str | None) -> Fmt | None:
+    """Pick json / html / pdf from an Accept header (q-values honoured; ties keep the order
+    json, html, pdf). None if nothing acceptable."""
+    if not accept or not accept.strip():
+        return "json"
+    best: tuple[tuple[float, int, int, int], Fmt] | None = None
+    refused = {_BY_TYPE[p.split(";")[0].strip().lower()] for p in accept.split(",")
+               if p.split(";")[0].strip().lower() in _BY_TYPE
+               and any(f.strip() in ("q=0", "q=0.0", "q=0.00", "q=0.000")
+                       for f in p.split(";")[1:])}
+    for order, part in enumerate(accept.split(",")):
+        fields = [f.strip() for f in part.split(";")]
+        mtype = fields[0].lower()
+        q = 1.0
+        for f in fields[1:]:
+            if f.startswith("q="):
+                try:
+                    q = float(f[2:])
+                except ValueError:
+                    q = 0.0
+        if q <= 0:
+            continue
+        if mtype in ("*/*", "application/*"):
+            cands: list[Fmt] = ["json", "html", "pdf"] if mtype == "*/*" else ["json", "pdf"]
+        elif mtype == "text/*":
+            cands = ["html"]
+        elif mtype in _BY_TYPE:
+            cands = [_BY_TYPE[mtype]]  # type: ignore[list-item]
+        else:
+            continue
+        specific = 0 if "*" in mtype else 1
+        for rank, c in enumerate(cands):
+            if c in refused:
+                continue
+            key = (q, specific, -order, -rank)
+            if best is None or key > best[0]:
+                best = (key, c)
+    return best[1] if best else None
+
+
+def _not_found(request: Request, detail: str) -> Response:
+    return problem(404, "Report not found", detail=detail, instance=request.url.path,
+                   type_=TYPE_BASE + "report_not_found")
+
+
+def _send(fmt: Fmt, content: bytes, stem: str, *, etag: str | None = None) -> Response:
+    disposition = "attachment" if fmt == "pdf" else "inline"
+    headers = {"Content-Disposition": f'{disposition}; filename="{stem}.{fmt}"',
+               "Vary": "Accept", "Cache-Control": "private, max-age=0"}
+    if etag:
+        headers["ETag"] = f'"{etag}"'
+    return Response(content, media_type=MEDIA[fmt], headers=headers)
+
+
+def _artifact(db: Session, name: str, *, job_id: str | None = None,
+              version_id: str | None = None) -> Artifact | None:
+    stmt = select(Artifact).options(undefer(Artifact.content)).where(Artifact.name == name)
+    stmt = stmt.where(Artifact.job_id == job_id) if job_id else stmt.where(
+        Artifact.calibration_version_id == version_id)
+    return db.execute(stmt).scalar_one_or_none()
+
+
+def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> Response:
+    job = jobs_uc.get_job(db, job_id)
+    if fmt is None:
+        return problem(406, "Not acceptable", detail="reports are available as "
+                       "application/json, text/html and application/pdf",
+                       instance=request.url.path, type_=TYPE_BASE + "not_acceptable")
+    if job.status != "succeeded":
+        return problem(409, "Job has no report", detail=f"job is {job.status}",
+                       instance=request.url.path, type_=TYPE_BASE + "not_finished")
+    stem = f"lvmcal-job-{job.id}-report"
+    if fmt == "json":
+        res = db.execute(select(JobResult).options(undefer(JobResult.report))
+                         .where(JobResult.job_id == job_id)).scalar_one_or_none()
+        if res is None or res.report is None:
+            return _not_found(request, f"job {job_id} has no QA report")
+        body = json.dumps(res.report, ensure_ascii=False).encode()
+        return _send("json", body, stem)
+    art = _artifact(db, f"report.{fmt}", job_id=job_id)
+    if art is None:
+        why = " (PDF rendering is disabled or failed; see the JSON report's 'rendering')" \
+            if fmt == "pdf" else ""
+        return _not_found(request, f"job {job_id} has no {fmt.upper()} report{why}")
+    return _send(fmt, art.content, stem, etag=art.sha256)
+
+
+def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Request,
+                    db: Session) -> Response:
+    v = db.execute(select(CalibrationVersion).where(CalibrationVersion.network_id == network_id,
+                                                    CalibrationVersion.number == number)
+                   ).scalar_one_or_none()
+    if v is None:
+        return problem(404, "Not found", detail=f"network {network_id!r} has no calibration "
+                       f"version {number}", instance=request.url.path,
+                       type_=TYPE_BASE + "not_found")
+    if fmt is None:
+        return problem(406, "Not acceptable", detail="reports are available as "
+                       "application/json, text/html and application/pdf",
+                       instance=request.url.path, type_=TYPE_BASE + "not_acceptable")
+    art = _artifact(db, f"report.{fmt}", version_id=v.id)
+    if art is None:
+        return _not_found(request, f"calibration version {number} of {network_id!r} has no "
+                          f"{fmt.upper()} report (reports are rendered when the version is "
+                          "created)")
+    return _send(fmt, art.content, f"lvmcal-{network_id}-v{number}-report", etag=art.sha256)
+
+
+@router.get("/jobs/{job_id}/report", responses=_RESPONSES,
+            summary="A finished job's QA report (Accept: JSON, HTML or PDF)")
+def get_job_report(job_id: str, request: Request, db: Session = Depends(db_session)):
+    return _job_report(job_id, negotiate(request.headers.get("accept")), request, db)
+
+
+@router.get("/jobs/{job_id}/report.{fmt}", responses=_RESPONSES,
+            summary="A finished job's QA report in the named format")
+def get_job_report_as(job_id: str, fmt: Fmt, request: Request,
+                      db: Session = Depends(db_session)):
+    return _job_report(job_id, fmt, request, db)
+
+
+@router.get("/networks/{network_id}/versions/{number}/report", responses=_RESPONSES,
+            summary="A calibration version's QA report (Accept: JSON, HTML or PDF)")
+def get_version_report(network_id: str, number: int, request: Request,
+                       db: Session = Depends(db_session)):
+    return _version_report(network_id, number, negotiate(request.headers.get("accept")),
+                           request, db)
+
+
+@router.get("/networks/{network_id}/versions/{number}/report.{fmt}", responses=_RESPONSES,
+            summary="A calibration version's QA report in the named format")
+def get_version_report_as(network_id: str, number: int, fmt: Fmt, request: Request,
+                          db: Session = Depends(db_session)):
+    return _version_report(network_id, number, fmt, request, db)

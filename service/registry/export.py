@@ -1,0 +1,175 @@
+"""The calibration record a person can file: one self-contained JSON document per version.
+
+It carries everything the version is (parameters, full covariance, datum, statistics,
+provenance), its review and activation signatures, the audit events about the version, its
+producing job and its input sessions (each with its chain hash), the result of re-checking
+the version's own hashes, and the audit chain's head at export time. ``record_sha256`` is
+the SHA-256 of the canonical JSON of the record without that field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, undefer
+
+from service.audit import verify_chain
+from service.db.models import (
+    Artifact,
+    CalibrationVersion,
+    Job,
+    MeasurementSession,
+    Network,
+    utcnow,
+)
+from service.registry.events import chain_head, event_dict, events_about
+from service.registry.versions import (
+    get_version,
+    load_covariance,
+    state_hash,
+    verify_content,
+    versions_with_covariance,
+)
+from service.usecases.errors import NotFound
+
+RECORD_TYPE = "lvmcal.calibration-record"
+RECORD_SCHEMA = 1
+
+
+def _default(o: Any) -> Any:
+    if isinstance(o, datetime):
+        return o.isoformat()
+    raise TypeError(f"not JSON-able: {type(o).__name__}")
+
+
+def canonical(body: dict[str, Any]) -> str:
+    """Canonical JSON (sorted keys, no spaces, datetimes as ISO 8601)."""
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), default=_default)
+
+
+def version_record(db: Session, network_id: str, number: int, *,
+                   verify_log: bool = True) -> dict[str, Any]:
+    """The full record of version ``number`` (see module docstring)."""
+    v = get_version(db, network_id, number, covariance=True)
+    net = db.get(Network, network_id)
+    job = db.get(Job, v.job_id) if v.job_id else None
+    cov = load_covariance(v)
+    session_ids = [i.get("session_id") for i in v.inputs]
+    events = events_about(db, [v.id, job.id if job else None, *session_ids])
+    head = chain_head(db)
+    chain = None
+    if verify_log:
+        res = verify_chain(db)
+        chain = {"valid": res.valid, "events": res.events, "head_hash": res.head_hash,
+                 "problems": res.problems}
+    record: dict[str, Any] = {
+        "record_type": RECORD_TYPE, "schema_version": RECORD_SCHEMA, "generated_at": utcnow(),
+        "network": {"id": net.id, "name": net.name, "kind": net.kind,
+                    "instruments": net.instruments, "tolerances": net.tolerances},
+        "version": {
+            "id": v.id, "number": v.number, "kind": v.kind, "status": v.status,
+            "content_sha256": v.content_sha256, "state_sha256": state_hash(v),
+            "parameters": v.parameters, "parameter_names": v.parameter_names,
+            "datum": v.datum, "variance_factor": v.variance_factor, "dof": v.dof,
+            "residual_stats": v.residual_stats, "inputs": v.inputs, "solver": v.solver,
+            "created_by": v.created_by, "created_at": v.created_at,
+        },
+        "covariance": {"parameter_names": v.parameter_names, "shape": v.covariance_shape,
+                       "dtype": v.covariance_dtype, "sha256": v.covariance_sha256,
+                       "matrix": cov.tolist()},
+        "approval": None if v.reviewed_by is None else {
+            "approved_by": v.reviewed_by, "approved_at": v.reviewed_at,
+            "meaning": v.review_meaning},
+        "activation": None if v.activated_by is None else {
+            "activated_by": v.activated_by, "activated_at": v.activated_at},
+        "last_status_change": {"status": v.status, "by": v.status_changed_by,
+                               "at": v.status_changed_at, "reason": v.status_reason},
+        "job": None if job is None else {
+            "id": job.id, "kind": job.kind, "status": job.status, "created_by": job.created_by,
+            "created_at": job.created_at, "started_at": job.started_at,
+            "finished_at": job.finished_at, "worker": job.worker},
+        "integrity": {"content_problems": verify_content(v)},
+        "documents": [{"name": a.name, "media_type": a.media_type, "sha256": a.sha256,
+                       "href": f"/v1/networks/{network_id}/versions/{number}/{a.name}"}
+                      for a in version_artifacts(db, v.id)],
+        "audit": {"events": [event_dict(e) for e in events],
+                  "chain_head": {"seq": head.seq, "hash": head.hash},
+                  "verification": chain},
+    }
+    record["record_sha256"] = hashlib.sha256(canonical(record).encode()).hexdigest()
+    return record
+
+
+# ------------------------------------------------------------------ readable documents
+REPORT_MEDIA = {"html": "text/html; charset=utf-8", "pdf": "application/pdf",
+                "json": "application/json"}
+
+
+def version_dict(v: CalibrationVersion, *, covariance: bool = True) -> dict[str, Any]:
+    """A version's fields as a plain dict (what the report renderer takes)."""
+    out = {"id": v.id, "network_id": v.network_id, "number": v.number, "status": v.status,
+           "kind": v.kind, "parameters": v.parameters, "parameter_names": v.parameter_names,
+           "datum": v.datum, "variance_factor": v.variance_factor, "dof": v.dof,
+           "residual_stats": v.residual_stats, "inputs": v.inputs, "solver": v.solver,
+           "content_sha256": v.content_sha256, "job_id": v.job_id,
+           "created_at": v.created_at.isoformat() if v.created_at else None,
+           "created_by": v.created_by, "reviewed_by": v.reviewed_by,
+           "review_meaning": v.review_meaning}
+    if covariance:
+        out["covariance"] = load_covariance(v)
+    return out
+
+
+def version_artifacts(db: Session, version_id: str) -> list[Artifact]:
+    """Documents stored with a version (report.html / .pdf / .json), by name."""
+    return list(db.execute(select(Artifact).where(Artifact.calibration_version_id == version_id)
+                           .order_by(Artifact.name)).scalars())
+
+
+def _session_meta(db: Session, ref: dict[str, Any]) -> dict[str, Any]:
+    """An input session as the renderer names it (id, sha256, operator, times)."""
+    sess = db.get(MeasurementSession, ref.get("session_id")) if ref.get("session_id") else None
+    return {**ref, "id": ref.get("session_id"),
+            "operator": sess.operator if sess else None,
+            "measured_at": sess.measured_at.isoformat() if sess and sess.measured_at else None,
+            "uploaded_by": sess.uploaded_by if sess else None}
+
+
+def version_report(db: Session, network_id: str, number: int, fmt: str
+                   ) -> tuple[bytes, str, bool]:
+    """(content, media type, stored) of the version's readable report in ``fmt``.
+
+    The stored artifact when the worker kept one; otherwise rendered now by
+    :func:`service.reports.render_version_report` (not stored: a GET writes nothing).
+    """
+    v = get_version(db, network_id, number)
+    name = f"report.{fmt}"
+    stored = db.execute(select(Artifact).options(undefer(Artifact.content)).where(
+        Artifact.calibration_version_id == v.id, Artifact.name == name)).scalar_one_or_none()
+    if stored is not None:
+        return stored.content, stored.media_type, True
+    try:
+        from service.reports import render_version_report
+    except ImportError as exc:
+        raise NotFound(f"version {number} has no stored {name} and no report renderer is "
+                       "installed", reason="no_report") from exc
+    history = [version_dict(h) for h in versions_with_covariance(db, network_id)
+               if h.kind == v.kind and h.number <= v.number]
+    net = db.get(Network, network_id)
+    head = chain_head(db)
+    this = version_dict(v)
+    this["inputs"] = [_session_meta(db, i) for i in v.inputs]
+    _report, artifacts = render_version_report(
+        this, history,
+        network={"id": net.id, "name": net.name, "kind": net.kind,
+                 "tolerances": net.tolerances, "instruments": net.instruments},
+        audit={"available": True, "seq": int(head.seq), "hash": head.hash, "verified": False},
+        pdf=fmt == "pdf")
+    for art_name, media_type, content in artifacts:
+        if art_name == name:
+            return content, media_type, False
+    raise NotFound(f"the report renderer produced no {name}", reason="no_report")

@@ -223,8 +223,9 @@ class WmpsOrientationData(Strict):
 
 class ReferenceReceiver(Strict):
     id: Identifier
-    position: Vec3
-    scans: list[list[AnglePair]] = Field(min_length=2, description="Repeated scans: [scan][t].")
+    position: Vec3 | None = Field(None, description="Known position; null = positioned from "
+                                  "its own mean scan angles.")
+    scans: list[list[AnglePair]] = Field(min_length=3, description="Repeated scans: [scan][t].")
 
 
 class WmpsMeasureData(Strict):
@@ -248,6 +249,9 @@ class WmpsMeasureData(Strict):
             _check_rows(ref.scans, t, "transmitter", f"references[{k}].scans")
         if self.weighting.startswith("dynamic") and not self.references:
             raise PydanticCustomError("missing", "dynamic weighting needs reference receivers", {})
+        if len({r.position is None for r in self.references}) > 1:
+            raise PydanticCustomError("mixed", "give every reference position or none", {})
+        _unique_ids([r.id for r in self.receivers], "receivers")
         return self
 
 

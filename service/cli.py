@@ -14,6 +14,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -31,8 +32,21 @@ def migrate() -> None:
     command.upgrade(cfg, "head")
 
 
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Linux: the worker gets SIGTERM when ``serve`` dies, even by SIGKILL (no orphans)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def _serve(args) -> int:
     migrate()
+    # uvicorn restores this handler and re-raises SIGTERM after its graceful shutdown:
+    # turning it into SystemExit lets the finally block below stop the workers.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     workers = []
     if not args.no_worker:
         from service.settings import get_settings
@@ -41,7 +55,8 @@ def _serve(args) -> int:
         if get_settings().distributed:
             cmd = [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
                    "--loglevel", "INFO", "--concurrency", "1"]
-        workers = [subprocess.Popen(cmd) for _ in range(args.workers)]
+        workers = [subprocess.Popen(cmd, preexec_fn=_die_with_parent)
+                   for _ in range(args.workers)]
     try:
         return _api(args)
     finally:

@@ -27,7 +27,7 @@ def test_serve_runs_api_and_worker(live_env, tmp_path):
     log = open(tmp_path / "serve.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
                             env={**os.environ, **live_env}, cwd=ROOT, stdout=log,
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
     try:
         def ready():
@@ -55,4 +55,13 @@ def test_serve_runs_api_and_worker(live_env, tmp_path):
             proc.wait(30)
         except subprocess.TimeoutExpired:
             proc.kill()
+        # serve must have stopped its worker: nothing of its process group may survive
+        try:
+            os.killpg(proc.pid, 0)
+            survivors = True
+        except ProcessLookupError:
+            survivors = False
+        if survivors:
+            os.killpg(proc.pid, signal.SIGKILL)
+        assert not survivors, "lvmcal serve left worker processes behind"
         sys.stderr.write((tmp_path / "serve.log").read_text(errors="replace")[-3000:])

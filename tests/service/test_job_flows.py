@@ -1,0 +1,93 @@
+"""Whole job flows through the API and the same use case the workers run (in-process):
+calibrate -> review -> activate -> measure with the active version, for both families."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from service.usecases.jobs import execute_job
+from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
+from tests.support.wmps_sessions import measure_upload, orientation_upload
+
+REVIEWER = {"X-Actor": "rita.reviewer", "X-Roles": "reviewer"}
+
+
+def _run(client, body: dict) -> dict:
+    r = client.post("/v1/sessions", json=body)
+    assert r.status_code == 202, r.text
+    job_id = r.json()["job"]["id"]
+    assert execute_job(job_id, "test-worker") in ("succeeded", "failed")
+    return client.get(f"/v1/jobs/{job_id}").json()
+
+
+def _approve_and_activate(client, network: str, number: int) -> None:
+    base = f"/v1/networks/{network}/versions/{number}"
+    r = client.post(base + "/approve", headers=REVIEWER,
+                    json={"meaning": "reviewed residuals and uncertainties; approved for use"})
+    assert r.status_code == 200, r.text
+    r = client.post(base + "/activate", headers=REVIEWER, json={})
+    assert r.status_code == 200, r.text
+
+
+def test_multilateration_calibrate_approve_measure(client, network):
+    rng = np.random.default_rng(21)
+    st, home, tg = selfcal_truth(rng, m=25)
+    body = selfcal_upload(network, relative_lengths(st, home, tg, 0.001, rng), 0.001,
+                          nominal=st + rng.uniform(-200, 200, st.shape))
+    job = _run(client, body)
+    assert job["status"] == "succeeded", job
+    # a measurement needs an active version: refused before activation, with the field named
+    pts = tg[:5] + 100.0
+    d = np.linalg.norm(pts[:, None] - st[None], axis=2) - np.linalg.norm(home - st, axis=1)
+    measure = {"network_id": network, "kind": "multilateration.measure",
+               "measured_at": "2026-12-02T09:00:00Z", "operator": "test",
+               "data": {"station_ids": ["B1", "B2", "B3", "B4"], "sigma": 0.001,
+                        "lengths": (d + rng.normal(0, 0.001, d.shape)).tolist(),
+                        "reference_points": [{"index": 0, "coordinates": pts[0].tolist(),
+                                              "uncertainty": 0.001}]}}
+    r = client.post("/v1/sessions", json=measure)
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "data.calibration_version"
+    _approve_and_activate(client, network, 1)
+    job = _run(client, measure)
+    assert job["status"] == "succeeded", job
+    res = client.get(f"/v1/jobs/{job['id']}/result").json()
+    assert res["result"]["calibration_version"]["number"] == 1
+    assert job["calibration_version_id"] == res["result"]["calibration_version"]["id"]
+    est = np.array(res["result"]["points"])
+    cov = np.array(res["result"]["covariance"])
+    # truth is in the 3-2-1 frame already; Mahalanobis distances are chi^2(3)-sized
+    m2 = np.einsum("ki,kij,kj->k", est - pts, np.linalg.inv(cov), est - pts)
+    assert np.all(m2 < stats.chi2.ppf(0.9999, 3)), m2
+    assert res["result"]["reference_checks"][0]["en"] < 1.5
+
+
+def test_wmps_orientation_then_weighted_measurement(client):
+    r = client.post("/v1/networks", json={"id": "wmps-1", "name": "iGPS hall", "kind": "wmps"})
+    assert r.status_code == 201
+    sc, body = orientation_upload("wmps-1", seed=4)
+    job = _run(client, body)
+    assert job["status"] == "succeeded", job
+    res = client.get(f"/v1/jobs/{job['id']}/result").json()
+    assert res["calibration_version"]["number"] == 1
+    assert res["result"]["global_test"]["passed"]
+    _approve_and_activate(client, "wmps-1", 1)
+
+    pts, body = measure_upload("wmps-1", sc.transmitters_true, np.random.default_rng(9))
+    job = _run(client, body)
+    assert job["status"] == "succeeded", job
+    out = client.get(f"/v1/jobs/{job['id']}/result").json()["result"]
+    assert out["calibration_version"]["number"] == 1 and out["weighting"] == "dynamic-nearest"
+    ok = np.array(out["status"]) == "ok"
+    assert ok.mean() > 0.9
+    est, cov = np.array(out["positions"])[ok], np.array(out["covariance"])[ok]
+    m2 = np.einsum("ki,kij,kj->k", est - pts[ok], np.linalg.inv(cov), est - pts[ok])
+    # covariance includes the calibration's: the errors are of the stated size
+    assert np.median(m2) < 3 * stats.chi2.median(3), np.median(m2)
+    assert out["weights"] is not None
+
+
+def test_wrong_kind_for_network_is_refused(client, network):
+    _, body = orientation_upload(network, seed=1)
+    r = client.post("/v1/sessions", json=body)
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "kind"

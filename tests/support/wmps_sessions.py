@@ -1,0 +1,59 @@
+"""wMPS sessions (wire format) built from the engine's simulator with known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from metrology.wmps import rotation_to_vector
+from metrology.wmps.simulate import RegionalSigma, calibration_scenario, simulate_scans
+
+
+def _angles(theta: np.ndarray) -> list:
+    """(t, 2) scan angles of one receiver -> [[plane 0, plane 1], ...] with null = unseen."""
+    return [[None if np.isnan(v) else float(v) for v in pair] for pair in theta]
+
+
+def orientation_upload(network_id: str, seed: int = 0, n_transmitters: int = 4):
+    """(scenario, upload) for a calibration from control points with known coordinates."""
+    sc = calibration_scenario(np.random.default_rng(seed), n_transmitters=n_transmitters)
+    c = len(sc.control.receiver)
+    sig = np.broadcast_to(np.asarray(sc.control.sigma, float).reshape(c, -1), (c, 3)).max(1)
+    ctrl = {int(i): (xyz, s) for i, xyz, s in zip(sc.control.receiver, sc.control.xyz, sig,
+                                                   strict=True)}
+    receivers = []
+    for i, row in enumerate(sc.theta):
+        r = {"id": f"R{i}", "angles": _angles(row)}
+        if i in ctrl:
+            r["control_point"] = {"coordinates": ctrl[i][0].tolist(), "sigma": float(ctrl[i][1])}
+        receivers.append(r)
+    transmitters = [{"id": f"T{i + 1}", "planes": t.planes.tolist(),
+                     "nominal_pose": {"rotation_vector": rotation_to_vector(t.R).tolist(),
+                                      "translation": t.T.tolist()}}
+                    for i, t in enumerate(sc.transmitters_nominal)]
+    body = {"network_id": network_id, "kind": "wmps.orientation",
+            "measured_at": "2026-12-02T08:00:00Z", "operator": "test",
+            "data": {"transmitters": transmitters, "receivers": receivers,
+                     "sigma_angle": float(sc.sigma)}}
+    return sc, body
+
+
+def measure_upload(network_id: str, transmitters, rng: np.random.Generator, *,
+                   n_points: int = 30, weighting: str = "dynamic-nearest"):
+    """(true points, upload): 3 reference receivers with 40 scans each, region-wise noise."""
+    t = len(transmitters)
+    centres = np.array([[1500.0, 1500.0, 800.0], [3000.0, 3500.0, 1200.0],
+                        [4500.0, 2000.0, 1600.0]])
+    sig = rng.uniform(5e-6, 4e-5, (3, t, 2))
+    smap = RegionalSigma(centres, sig)
+    scans = simulate_scans(transmitters, centres, smap, rng, n_scans=40)
+    pts = centres[np.arange(n_points) % 3] + rng.uniform(-400, 400, (n_points, 3))
+    theta = simulate_scans(transmitters, pts, smap, rng)
+    body = {"network_id": network_id, "kind": "wmps.measure",
+            "measured_at": "2026-12-03T08:00:00Z", "operator": "test",
+            "data": {"transmitter_ids": [f"T{i + 1}" for i in range(t)],
+                     "references": [{"id": f"REF{i}", "position": centres[i].tolist(),
+                                     "scans": [_angles(one) for one in s]} for i, s in enumerate(scans)],
+                     "receivers": [{"id": f"P{i}", "angles": _angles(row)}
+                                   for i, row in enumerate(theta)],
+                     "weighting": weighting}}
+    return pts, body

@@ -52,7 +52,8 @@ def measure_upload(network_id: str, transmitters, rng: np.random.Generator, *,
             "measured_at": "2026-12-03T08:00:00Z", "operator": "test",
             "data": {"transmitter_ids": [f"T{i + 1}" for i in range(t)],
                      "references": [{"id": f"REF{i}", "position": centres[i].tolist(),
-                                     "scans": [_angles(one) for one in s]} for i, s in enumerate(scans)],
+                                     "scans": [_angles(one) for one in s]}
+                                    for i, s in enumerate(scans)],
                      "receivers": [{"id": f"P{i}", "angles": _angles(row)}
                                    for i, row in enumerate(theta)],
                      "weighting": weighting}}

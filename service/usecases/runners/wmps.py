@@ -102,7 +102,7 @@ def run_measure(ctx: JobContext) -> Outcome:
     order = [d.transmitter_ids.index(t) if t in d.transmitter_ids else None for t in cal_ids]
 
     def reorder(theta: np.ndarray) -> np.ndarray:  # wire column order -> calibration order
-        out = np.full(theta.shape[:-2] + (len(cal_ids), 2), np.nan)
+        out = np.full((*theta.shape[:-2], len(cal_ids), 2), np.nan)
         for j, src in enumerate(order):
             if src is not None:
                 out[..., j, :] = theta[..., src, :]

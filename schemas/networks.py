@@ -20,6 +20,8 @@ class Tolerances(Strict):
     max_pdop: PositiveFinite = Field(3.0, description="Largest PDOP / geometry figure accepted.")
     mc_ratio_band: PositiveFinite = Field(0.2, description="Accept |MC/linear sigma - 1| below.")
     max_en: PositiveFinite = Field(1.0, description="Largest E_n at reference points.")
+    max_rejected_fraction: Annotated[float, Field(ge=0, le=1)] = Field(
+        0.05, description="Largest fraction of observations rejected by data snooping.")
     global_test_alpha: Annotated[float, Field(gt=0, lt=0.5)] = 0.05
 
 

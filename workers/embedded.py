@@ -16,7 +16,12 @@ from contextlib import contextmanager
 
 from service.db.engine import unit_of_work
 from service.settings import get_settings
-from service.usecases.jobs import JobTimeout, claimable_job_ids, execute_job
+from service.usecases.jobs import (
+    JobTimeout,
+    backfill_version_reports,
+    claimable_job_ids,
+    execute_job,
+)
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +74,7 @@ class EmbeddedRunner:
         log.info("embedded runner %s polling %s", self.name, get_settings().sqlalchemy_url)
         while not self.stopping:
             try:
-                if not self.run_once():
+                if not self.run_once() and not backfill_version_reports():
                     time.sleep(idle)
             except Exception:
                 log.exception("runner pass failed; retrying")

@@ -1,1 +1,8 @@
-"""Least-squares machinery shared by the multilateration and wMPS engines."""
+"""Least-squares machinery shared by the multilateration and wMPS engines.
+
+* :mod:`.statistics` - global variance test, Baarda's w-test, redundancy numbers;
+* :mod:`.schur` - Gauss-Newton / Levenberg-Marquardt with Schur elimination of small
+  per-point blocks (``schur_lm``, ``normal_blocks``, ``reduce_normal``,
+  ``schur_covariance``, ``hat_diagonal``, ``constrained_inverse``), batched over trials;
+* :mod:`.robust` - Huber IRLS weights.
+"""

@@ -15,7 +15,7 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session, undefer
+from sqlalchemy.orm import Session
 
 from service.audit import verify_chain
 from service.db.models import (
@@ -105,8 +105,6 @@ def version_record(db: Session, network_id: str, number: int, *,
 
 
 # ------------------------------------------------------------------ readable documents
-REPORT_MEDIA = {"html": "text/html; charset=utf-8", "pdf": "application/pdf",
-                "json": "application/json"}
 
 
 def version_dict(v: CalibrationVersion, *, covariance: bool = True) -> dict[str, Any]:
@@ -139,27 +137,17 @@ def _session_meta(db: Session, ref: dict[str, Any]) -> dict[str, Any]:
             "uploaded_by": sess.uploaded_by if sess else None}
 
 
-def version_report(db: Session, network_id: str, number: int, fmt: str
-                   ) -> tuple[bytes, str, bool]:
-    """(content, media type, stored) of the version's readable report in ``fmt``.
-
-    The stored artifact when the worker kept one; otherwise rendered now by
-    :func:`service.reports.render_version_report` (not stored: a GET writes nothing).
-    """
-    v = get_version(db, network_id, number)
-    name = f"report.{fmt}"
-    stored = db.execute(select(Artifact).options(undefer(Artifact.content)).where(
-        Artifact.calibration_version_id == v.id, Artifact.name == name)).scalar_one_or_none()
-    if stored is not None:
-        return stored.content, stored.media_type, True
+def render_version_documents(db: Session, v: CalibrationVersion, *, pdf: bool = True
+                             ) -> list[tuple[str, str, bytes]]:
+    """Render a version's report (JSON, HTML and, if ``pdf``, PDF) with its drift history."""
     try:
         from service.reports import render_version_report
     except ImportError as exc:
-        raise NotFound(f"version {number} has no stored {name} and no report renderer is "
+        raise NotFound(f"version {v.number} has no stored report and no report renderer is "
                        "installed", reason="no_report") from exc
-    history = [version_dict(h) for h in versions_with_covariance(db, network_id)
+    history = [version_dict(h) for h in versions_with_covariance(db, v.network_id)
                if h.kind == v.kind and h.number <= v.number]
-    net = db.get(Network, network_id)
+    net = db.get(Network, v.network_id)
     head = chain_head(db)
     this = version_dict(v)
     this["inputs"] = [_session_meta(db, i) for i in v.inputs]
@@ -168,8 +156,28 @@ def version_report(db: Session, network_id: str, number: int, fmt: str
         network={"id": net.id, "name": net.name, "kind": net.kind,
                  "tolerances": net.tolerances, "instruments": net.instruments},
         audit={"available": True, "seq": int(head.seq), "hash": head.hash, "verified": False},
-        pdf=fmt == "pdf")
-    for art_name, media_type, content in artifacts:
-        if art_name == name:
-            return content, media_type, False
-    raise NotFound(f"the report renderer produced no {name}", reason="no_report")
+        pdf=pdf)
+    return artifacts
+
+
+def versions_missing_reports(db: Session, older_than: datetime, limit: int = 10) -> list[str]:
+    """Ids of versions created before ``older_than`` with no stored report (their worker
+    died between committing the version and rendering its report)."""
+    has = select(Artifact.calibration_version_id).where(
+        Artifact.calibration_version_id.is_not(None))
+    stmt = (select(CalibrationVersion.id).where(CalibrationVersion.id.not_in(has),
+                                                CalibrationVersion.created_at < older_than)
+            .order_by(CalibrationVersion.created_at).limit(limit))
+    return list(db.execute(stmt).scalars())
+
+
+def store_version_documents(db: Session, version_id: str) -> int:
+    """Render and store a version's report artifacts once (idempotent); returns how many."""
+    if version_artifacts(db, version_id):
+        return 0
+    v = db.get(CalibrationVersion, version_id)
+    artifacts = render_version_documents(db, v)
+    for name, media_type, content in artifacts:
+        db.add(Artifact(calibration_version_id=v.id, name=name, media_type=media_type,
+                        content=content, sha256=hashlib.sha256(content).hexdigest()))
+    return len(artifacts)

@@ -21,7 +21,6 @@ from schemas.networks import Tolerances
 
 #: Largest share of observations data snooping may reject before the check fails. Not (yet)
 #: a field of :class:`schemas.networks.Tolerances`; read from the tolerances dict if present.
-DEFAULT_MAX_REJECTED_FRACTION = 0.05
 #: Rows of point tables (worst points) shown in a report; the result holds all of them.
 MAX_TABLE_ROWS = 20
 
@@ -90,7 +89,6 @@ def resolve_tolerances(raw: Mapping[str, Any] | None) -> tuple[dict[str, Any], l
     """The network's tolerances with defaults filled in, plus notes on anything ignored."""
     notes: list[str] = []
     raw = dict(raw or {})
-    extra_frac = raw.pop("max_rejected_fraction", None)
     known = {k: v for k, v in raw.items() if k in Tolerances.model_fields}
     unknown = sorted(set(raw) - set(known))
     if unknown:
@@ -100,9 +98,6 @@ def resolve_tolerances(raw: Mapping[str, Any] | None) -> tuple[dict[str, Any], l
     except ValueError as exc:
         notes.append(f"network tolerances invalid ({exc.__class__.__name__}); defaults used")
         tol = Tolerances().model_dump()
-    frac = num(extra_frac)
-    tol["max_rejected_fraction"] = frac if frac is not None and 0 <= frac <= 1 else (
-        DEFAULT_MAX_REJECTED_FRACTION)
     return tol, notes
 
 

@@ -35,6 +35,9 @@ from service.reports.checks import pdop_values
 #: Largest number of points drawn in a scatter plot; more are subsampled (said in the caption).
 MAX_PLOT_POINTS = 4000
 WIDTH = 7.2  # in, fits A4 portrait with 18 mm margins
+#: Scatter layers with more markers than this are embedded as a bitmap inside the SVG (axes,
+#: labels and text stay vector), which keeps large reports small and the PDF fast.
+RASTER_ABOVE = 600
 
 RC = {"svg.fonttype": "none", "font.size": 8.5, "axes.titlesize": 9.5, "axes.labelsize": 8.5,
       "legend.fontsize": 7.5, "xtick.labelsize": 7.5, "ytick.labelsize": 7.5,
@@ -58,6 +61,7 @@ def to_svg(fig: Figure, pid: str, title: str) -> str:
         fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
     s = buf.getvalue()
     s = s[s.index("<svg"):]
+    s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, count=1, flags=re.S)
     s = s.replace("<svg ", f'<svg id="plot-{pid}" data-plot="{pid}" role="img" '
                   f'aria-label="{escape(title)}" ', 1)
     head_end = s.index(">") + 1
@@ -109,10 +113,12 @@ def plot_layout(stations: np.ndarray, station_ids: Sequence[str], points: np.nda
             if values is not None and np.isfinite(values).any():
                 v = np.where(np.isfinite(values), values, np.nan)
                 sc = ax.scatter(points[:, i], points[:, j], c=v, s=9, cmap=POINT_CMAP,
-                                label=point_label, zorder=2, linewidths=0)
+                                label=point_label, zorder=2, linewidths=0,
+                                rasterized=len(points) > RASTER_ABOVE)
             else:
                 ax.scatter(points[:, i], points[:, j], s=9, color="#2e86c1",
-                           label=point_label, zorder=2, linewidths=0)
+                           label=point_label, zorder=2, linewidths=0,
+                           rasterized=len(points) > RASTER_ABOVE)
         if refs is not None and len(refs):
             ax.scatter(refs[:, i], refs[:, j], marker="s", s=36, facecolors="none",
                        edgecolors="#7d3c98", linewidths=1.2, label="reference points",
@@ -159,7 +165,8 @@ def plot_residuals(v: np.ndarray, w: np.ndarray | None, labels: Sequence[str], *
             col = data[:, c]
             ok = np.isfinite(col)
             x = c + rng.uniform(-0.18, 0.18, ok.sum())
-            ax.scatter(x, col[ok], s=7, color="#2e86c1", alpha=0.7, linewidths=0)
+            ax.scatter(x, col[ok], s=7, color="#2e86c1", alpha=0.7, linewidths=0,
+                       rasterized=v.shape[0] > RASTER_ABOVE)
             if rejected is not None:
                 rj = rejected[:, c] & ok
                 if rj.any():
@@ -288,7 +295,7 @@ def plot_pdop_map(stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
             ax.clabel(cs, fmt=lambda _v: f"tol. {tolerance:g}", fontsize=6.5)
         if points is not None and len(points):
             ax.scatter(points[:, i], points[:, j], s=4, color="white", edgecolors="black",
-                       linewidths=0.3, alpha=0.8)
+                       linewidths=0.3, alpha=0.8, rasterized=len(points) > RASTER_ABOVE)
         ax.scatter(stations[:, i], stations[:, j], marker="^", s=40, color=STATION_COLOR,
                    edgecolors="black", linewidths=0.5, clip_on=True)
         ax.set_xlim(lo[i], hi[i])

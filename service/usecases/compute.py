@@ -101,8 +101,11 @@ def compute_job(job_id: str) -> Outcome:
     return outcome
 
 
-def store_outcome(db: Session, claim, outcome: Outcome) -> None:
-    """Write result, artifacts, calibration version and audit events; mark the job done."""
+def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
+    """Write result, artifacts, calibration version and audit events; mark the job done.
+
+    Returns the id of the calibration version created, if any.
+    """
     job = db.get(Job, claim.job_id)
     sess = db.get(MeasurementSession, job.session_id)
     now = utcnow()
@@ -124,6 +127,7 @@ def store_outcome(db: Session, claim, outcome: Outcome) -> None:
     append_event(db, actor=f"worker:{claim.worker}", action="job.succeeded", subject_type="job",
                  subject_id=job.id, network_id=job.network_id,
                  details={"attempt": claim.attempt, "summary": _small(outcome.summary)})
+    return version.id if version is not None else None
 
 
 def _small(summary: dict) -> dict:

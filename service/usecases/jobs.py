@@ -155,7 +155,9 @@ def execute_job(job_id: str, worker: str,
         with unit_of_work() as db:
             if not _still_owned(db, claim):
                 return "lost"
-            store_outcome(db, claim, outcome)
+            version_id = store_outcome(db, claim, outcome)
+        if version_id:
+            _store_version_report(version_id)
         return "succeeded"
     except MetrologyError as exc:
         err = {"reason": exc.reason, "message": exc.message, "field": exc.field}
@@ -179,6 +181,33 @@ def execute_job(job_id: str, worker: str,
             _finish_failed(db, job, {"reason": "internal_error", "message": repr(exc)[:2000]},
                            worker)
             return "failed"
+
+
+def backfill_version_reports(limit: int = 5) -> int:
+    """Render reports of versions whose worker died before doing so; returns how many."""
+    from service.registry.export import versions_missing_reports
+
+    older = utcnow() - timedelta(seconds=get_settings().stale_after_s)
+    with unit_of_work() as db:
+        ids = versions_missing_reports(db, older, limit)
+    for version_id in ids:
+        _store_version_report(version_id)
+    return len(ids)
+
+
+def _store_version_report(version_id: str) -> None:
+    """Render the new version's report in the worker, after the version committed.
+
+    Outside the job's transaction so the network row lock is not held while rendering; if
+    the worker dies here the version stands and its report is rendered on first request.
+    """
+    from service.registry.export import store_version_documents
+
+    try:
+        with unit_of_work() as db:
+            store_version_documents(db, version_id)
+    except Exception:
+        log.exception("could not render the report of calibration version %s", version_id)
 
 
 def _still_owned(db: Session, claim: Claim) -> bool:

@@ -48,6 +48,9 @@ def test_multilateration_calibrate_approve_measure(client, network):
                                               "uncertainty": 0.001}]}}
     r = client.post("/v1/sessions", json=measure)
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "data.calibration_version"
+    # the version's report was rendered by the worker and stored with the version
+    pdf = client.get(f"/v1/networks/{network}/versions/1/report.pdf")
+    assert pdf.status_code == 200 and pdf.content.startswith(b"%PDF")  # stored-only route
     _approve_and_activate(client, network, 1)
     job = _run(client, measure)
     assert job["status"] == "succeeded", job
@@ -91,3 +94,26 @@ def test_wrong_kind_for_network_is_refused(client, network):
     _, body = orientation_upload(network, seed=1)
     r = client.post("/v1/sessions", json=body)
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "kind"
+
+
+def test_version_report_is_backfilled_when_the_worker_died_before_rendering(client, network,
+                                                                            monkeypatch):
+    from service.usecases import jobs
+
+    monkeypatch.setattr(jobs, "_store_version_report", lambda _vid: None)  # "dies" here
+    rng = np.random.default_rng(2)
+    st, home, tg = selfcal_truth(rng, m=15)
+    job = _run(client, selfcal_upload(network, relative_lengths(st, home, tg, 0.001, rng),
+                                      0.001, nominal=st))
+    assert job["status"] == "succeeded"
+    assert client.get(f"/v1/networks/{network}/versions/1/report.json").status_code == 404
+    monkeypatch.undo()
+    monkeypatch.setenv("LVMCAL_STALE_AFTER_S", "0")
+    from service.settings import get_settings
+
+    get_settings.cache_clear()
+    assert jobs.backfill_version_reports() == 1
+    assert jobs.backfill_version_reports() == 0  # idempotent
+    r = client.get(f"/v1/networks/{network}/versions/1/report.json")
+    assert r.status_code == 200 and r.json()["report_type"] == "calibration_version"
+    assert r.json()["title"].startswith("Calibration version 1")

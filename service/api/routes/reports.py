@@ -15,6 +15,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
+from schemas.reports import Report
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
 from service.db.models import Artifact, CalibrationVersion, JobResult
@@ -27,8 +28,7 @@ MEDIA = {"json": "application/json", "html": "text/html; charset=utf-8",
          "pdf": "application/pdf"}
 _BY_TYPE = {"application/json": "json", "text/html": "html", "application/pdf": "pdf"}
 _RESPONSES = {
-    200: {"description": "The report", "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/Report"}},
+    200: {"description": "The report", "model": Report, "content": {
         "text/html": {"schema": {"type": "string"}},
         "application/pdf": {"schema": {"type": "string", "format": "binary"}}}},
     404: {"description": "No such job / version, or its report was not rendered"},

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
@@ -162,18 +162,6 @@ def get_record(network_id: str, number: int, db: Session = Depends(db_session)):
     name = f"{network_id}-v{number}-record.json"
     return _json(record, record["record_sha256"],
                  **{"Content-Disposition": f'attachment; filename="{name}"'})
-
-
-@router.get("/versions/{number}/report.{fmt}",
-            summary="The version's readable report (html, pdf, json): stored, else rendered",
-            responses={200: {"content": {m: {} for m in export.REPORT_MEDIA.values()}},
-                       404: {"description": "No report stored and no renderer installed"}})
-def get_report(network_id: str, number: int,
-               fmt: Annotated[str, Path(pattern="^(html|pdf|json)$")],
-               db: Session = Depends(db_session)) -> Response:
-    content, media_type, stored = export.version_report(db, network_id, number, fmt)
-    return Response(content, media_type=media_type,
-                    headers={"X-Report-Stored": "true" if stored else "false"})
 
 
 def _transition_response(db: Session, res: lifecycle.TransitionResult) -> JSONResponse:

@@ -99,13 +99,15 @@ def run_plan(ctx: JobContext) -> Outcome:
     d, k = up.data, up.units.length_to_mm
     stations = np.array([s.nominal for s in d.stations], float) * k
     targets = np.array(d.targets, float) * k
-    volume = None
+    volume, shape = None, (11, 11, 11)
     if d.volume is not None:
-        volume = {"min": (np.array(d.volume.min) * k).tolist(),
-                  "max": (np.array(d.volume.max) * k).tolist(), "step": d.volume.step * k}
+        lo, hi = np.array(d.volume.min) * k, np.array(d.volume.max) * k
+        volume = (lo, hi)
+        shape = tuple(int(n) for n in np.floor((hi - lo) / (d.volume.step * k)) + 1)
     res = ml.plan_layout(stations, targets, d.sigma * k, datum=d.datum, volume=volume,
-                      pdop_threshold=d.pdop_threshold)
-    result = {**res.to_dict(), "station_ids": [s.id for s in d.stations], "units": UNITS}
+                         grid_shape=shape)
+    result = {**res.to_dict(), "station_ids": [s.id for s in d.stations], "units": UNITS,
+              "pdop_threshold": d.pdop_threshold}
     summary = {"sum_of_variances": result.get("sum_of_variances"),
                "max_parameter_sigma": max(result.get("parameter_sigmas") or [0.0])}
     return Outcome(result=result, summary=summary)

@@ -1,0 +1,284 @@
+"""Benchmarks of the multilateration engine against straightforward scipy baselines.
+
+Run:  .venv/bin/python bench/bench_multilateration.py [--quick]
+
+Every figure is measured in the same run as its baseline (same data, same start values):
+
+1. one 4-station x 20-target self-calibration (Table 1 setup, starts truth +- 200 mm)
+   vs scipy.optimize.least_squares (method "lm", MINPACK, the fastest of its methods here)
+   with an analytic dense Jacobian;
+2. 1000 Monte Carlo trials (GUM S1) batched vs a Python loop of least_squares;
+3. 8 stations x 10,000 targets with the full covariance of the system parameters vs
+   least_squares with ``jac_sparsity`` (finite differences grouped by sparsity, lsmr) plus
+   a sparse LU for the covariance;
+4. memory: tracemalloc peak of a self-calibration at two sizes (should scale ~ m);
+5. 1,000,000 points trilaterated with full covariance (noise + calibration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+from scipy.sparse.linalg import splu
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from metrology.adjustment.schur import schur_lm
+from metrology.multilateration import SelfCalOptions, self_calibrate, trilaterate
+from metrology.multilateration.model import (
+    Model,
+    frame_321,
+    free_columns,
+    linear_trilateration,
+    pack,
+    unpack,
+)
+from metrology.multilateration.simulate import (
+    exact_lengths,
+    paper_layout,
+    perturb,
+    random_targets,
+    ring_layout,
+)
+
+SIGMA = 0.001
+
+
+# --------------------------------------------------------------------------- baseline model
+def _baseline_fun(n, m, L, cols, sparse_jac=False):
+    """Residual and Jacobian of the same problem for least_squares: x = [theta, targets]."""
+    p = len(cols)
+    valid = np.isfinite(L)
+
+    def unpack_x(x):
+        q = np.zeros(3 * n + 3)
+        q[cols] = x[:p]
+        S, H = unpack(q, n)
+        return S, H, x[p:].reshape(m, 3)
+
+    def fun(x):
+        S, H, T = unpack_x(x)
+        d = np.linalg.norm(T[:, None] - S[None], axis=-1)
+        d0 = np.linalg.norm(H - S, axis=-1)
+        r = (d - d0) - L
+        return (r[valid] / SIGMA)
+
+    def jac(x):
+        S, H, T = unpack_x(x)
+        dT = T[:, None] - S[None]
+        d = np.linalg.norm(dT, axis=-1)
+        u = dT / d[..., None]
+        u0 = (H - S) / np.linalg.norm(H - S, axis=-1)[:, None]
+        J = np.zeros((m, n, p + 3 * m))
+        Jq = np.zeros((m, n, n + 1, 3))
+        ar = np.arange(n)
+        Jq[:, ar, ar, :] = u0[None] - u
+        Jq[:, :, n, :] = -u0[None]
+        J[:, :, :p] = Jq.reshape(m, n, -1)[:, :, cols]
+        for j in range(m):  # straightforward dense Jacobian
+            J[j, :, p + 3 * j:p + 3 * j + 3] = u[j]
+        return J[valid] / SIGMA
+
+    return fun, jac
+
+
+def _start(S_true, H_true, L, rng, amount):
+    """Same start values for both solvers: perturbed stations/home in the 321 frame and
+    targets trilaterated from them."""
+    nom = perturb(S_true, amount, rng)
+    h0 = perturb(H_true, amount, rng)
+    R, t = frame_321(nom)
+    S0 = (nom - t) @ R.T
+    H0 = (h0 - t) @ R.T
+    rho = L + np.linalg.norm(H0 - S0, axis=1)
+    T0 = linear_trilateration(S0, rho, H0[None])
+    return nom, h0, S0, H0, T0
+
+
+def bench_single(repeats: int) -> dict:
+    S, H = paper_layout()
+    cols = free_columns(4, "321")
+    t_ours = t_core = t_base = 0.0
+    agree = 0.0
+    for k in range(repeats):
+        rng = np.random.default_rng(k)
+        T = random_targets(20, rng)
+        L, _ = exact_lengths(S, H, T)
+        L = L + SIGMA * rng.standard_normal(L.shape)
+        nom, h0, S0, H0, T0 = _start(S, H, L, rng, 200.0)
+        x0 = np.concatenate([pack(S0, H0)[cols], T0.ravel()])
+        fun, jac = _baseline_fun(4, 20, L, cols)
+        t = time.perf_counter()
+        base = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+        t_base += time.perf_counter() - t
+        t = time.perf_counter()
+        res = self_calibrate(L, SIGMA, nominal=nom, home=h0)
+        t_ours += time.perf_counter() - t
+        model = Model(L, 4, False, np.zeros(15), cols)
+        t = time.perf_counter()
+        core = schur_lm(model, x0[:9], T0, np.full(L.shape, 1 / SIGMA ** 2))
+        t_core += time.perf_counter() - t
+        assert core.status > 0 and res.converged
+        agree = max(agree, float(np.max(np.abs(base.x[:9] - res.parameters))))
+    return {"baseline_ms": 1e3 * t_base / repeats, "ours_ms": 1e3 * t_ours / repeats,
+            "core_ms": 1e3 * t_core / repeats, "ratio_full": t_base / t_ours,
+            "ratio_core": t_base / t_core, "max_param_diff_mm": agree}
+
+
+def bench_monte_carlo(trials: int) -> dict:
+    S, H = paper_layout()
+    cols = free_columns(4, "321")
+    rng = np.random.default_rng(42)
+    T = random_targets(20, rng)
+    L, _ = exact_lengths(S, H, T)
+    L = L + SIGMA * rng.standard_normal(L.shape)
+    nom, h0, *_ = _start(S, H, L, rng, 200.0)
+    t = time.perf_counter()
+    res0 = self_calibrate(L, SIGMA, nominal=nom, home=h0)
+    t_plain = time.perf_counter() - t
+    t = time.perf_counter()
+    res = self_calibrate(L, SIGMA, nominal=nom, home=h0,
+                         options=SelfCalOptions(monte_carlo_trials=trials, seed=1))
+    t_ours = time.perf_counter() - t - t_plain
+    # baseline: loop of least_squares from the solution over the same kind of perturbations
+    x_sol = np.concatenate([res0.parameters, res0.targets.ravel()])
+    rngb = np.random.default_rng(2)
+    vals = []
+    t = time.perf_counter()
+    for _ in range(trials):
+        Ls = L + SIGMA * rngb.standard_normal(L.shape)
+        fun, jac = _baseline_fun(4, 20, Ls, cols)
+        vals.append(least_squares(fun, x_sol, jac=jac, method="lm").x[:9])
+    t_base = time.perf_counter() - t
+    base_sig = np.std(vals, axis=0, ddof=1)
+    mc = res.monte_carlo
+    return {"trials": trials, "baseline_s": t_base, "ours_s": t_ours,
+            "ratio": t_base / t_ours, "mc_over_linear": mc["ratio"],
+            "baseline_over_ours_sigma": (base_sig / np.array(mc["sigmas"])).tolist()}
+
+
+def _big_session(m: int, seed: int = 0):
+    S = ring_layout(8)
+    H = np.array([1500.0, 1500.0, 2000.0])
+    rng = np.random.default_rng(seed)
+    T = random_targets(m, rng)
+    L, _ = exact_lengths(S, H, T)
+    L = L + SIGMA * rng.standard_normal(L.shape)
+    return S, H, L, rng
+
+
+def bench_large(m: int, with_baseline: bool = True) -> dict:
+    n = 8
+    S, H, L, rng = _big_session(m)
+    cols = free_columns(n, "321")
+    p = len(cols)
+    nom, h0, S0, H0, T0 = _start(S, H, L, rng, 20.0)
+    t = time.perf_counter()
+    res = self_calibrate(L, SIGMA, nominal=nom, home=h0)
+    t_ours = time.perf_counter() - t
+    out = {"m": m, "ours_s": t_ours, "iterations": res.iterations}
+    if with_baseline:
+        x0 = np.concatenate([pack(S0, H0)[cols], T0.ravel()])
+        fun, _jac = _baseline_fun(n, m, L, cols)
+        rows = np.arange(m * n)
+        js = np.repeat(np.arange(m), n)
+        spar = sp.lil_matrix((m * n, p + 3 * m), dtype=np.int8)
+        spar[:, :p] = 1
+        for c in range(3):
+            spar[rows, p + 3 * js + c] = 1
+        t = time.perf_counter()
+        base = least_squares(fun, x0, jac_sparsity=spar.tocsr(), method="trf",
+                             tr_solver="lsmr", xtol=1e-10, ftol=1e-10, x_scale="jac")
+        J = sp.csc_matrix(base.jac)
+        N = (J.T @ J).tocsc()
+        lu = splu(N)
+        E = np.zeros((p + 3 * m, p))
+        E[:p, :p] = np.eye(p)
+        cov_base = lu.solve(E)[:p] * SIGMA ** 0  # (J/sigma)^T (J/sigma) -> mm^2 directly
+        t_base = time.perf_counter() - t
+        out.update({"baseline_s": t_base, "ratio": t_base / t_ours,
+                    "baseline_nfev": int(base.nfev),
+                    "max_param_diff_mm": float(np.max(np.abs(base.x[:p] - res.parameters))),
+                    "sigma_ratio_max_dev": float(np.max(np.abs(
+                        np.sqrt(np.diag(cov_base)) /
+                        np.sqrt(np.diag(res.covariance_apriori)) - 1)))})
+    return out
+
+
+def bench_memory(sizes=(2500, 10000)) -> dict:
+    out = {}
+    for m in sizes:
+        S, H, L, rng = _big_session(m, seed=1)
+        nom = perturb(S, 20, rng)
+        tracemalloc.start()
+        self_calibrate(L, SIGMA, nominal=nom, home=H)
+        _cur, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        out[m] = peak / 1e6
+    a, b = sizes
+    out["ratio"] = out[b] / out[a]
+    out["size_ratio"] = b / a
+    return out
+
+
+def bench_trilateration(k: int) -> dict:
+    S, H = paper_layout()
+    rng = np.random.default_rng(5)
+    T = random_targets(20, rng)
+    L, _ = exact_lengths(S, H, T)
+    L = L + SIGMA * rng.standard_normal(L.shape)
+    cal = self_calibrate(L, SIGMA, nominal=perturb(S, 200, rng), home=H).calibration
+    P = random_targets(k, rng)
+    Lp, _ = exact_lengths(cal.stations, cal.home, P)
+    Lp += SIGMA * rng.standard_normal(Lp.shape)
+    t = time.perf_counter()
+    res = trilaterate(cal, Lp, SIGMA)
+    t_cov = time.perf_counter() - t
+    t = time.perf_counter()
+    trilaterate(cal, Lp, SIGMA, include_calibration_covariance=False)
+    t_nocov = time.perf_counter() - t
+    return {"points": k, "with_covariance_s": t_cov, "noise_only_s": t_nocov,
+            "ok": int(res.ok.sum()), "rms_error_mm": float(np.sqrt(np.nanmean(
+                np.sum((res.points - P) ** 2, axis=1))))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
+    args = ap.parse_args()
+    q = args.quick
+    print(f"numpy {np.__version__}, cpus {os.cpu_count()}")
+    single = bench_single(5 if q else 40)
+    print(f"[1] 4x20 calibration: least_squares {single['baseline_ms']:.2f} ms, "
+          f"self_calibrate {single['ours_ms']:.2f} ms (x{single['ratio_full']:.1f}), "
+          f"core Schur-LM {single['core_ms']:.2f} ms (x{single['ratio_core']:.1f}); "
+          f"max |diff| {single['max_param_diff_mm']:.1e} mm")
+    mc = bench_monte_carlo(100 if q else 1000)
+    print(f"[2] {mc['trials']} MC trials: least_squares loop {mc['baseline_s']:.2f} s, "
+          f"batched {mc['ours_s']:.3f} s (x{mc['ratio']:.0f}); MC/linear sigma "
+          f"{np.round(mc['mc_over_linear'], 3).tolist()}")
+    for m in ((1000,) if q else (5000, 10000)):
+        lg = bench_large(m)
+        print(f"[3] 8 x {m} targets + covariance: least_squares(jac_sparsity) "
+              f"{lg['baseline_s']:.2f} s, ours {lg['ours_s']:.3f} s (x{lg['ratio']:.1f}); "
+              f"max |diff| {lg['max_param_diff_mm']:.1e} mm, sigma dev "
+              f"{lg['sigma_ratio_max_dev']:.1e}")
+    mem = bench_memory((500, 2000) if q else (2500, 10000))
+    sizes = [k for k in mem if isinstance(k, int)]
+    print("[4] tracemalloc peak: " + ", ".join(f"m={k}: {mem[k]:.1f} MB" for k in sizes) +
+          f"; peak ratio {mem['ratio']:.2f} for size ratio {mem['size_ratio']:.0f}")
+    tr = bench_trilateration(100_000 if q else 1_000_000)
+    print(f"[5] {tr['points']} points trilaterated: with covariance "
+          f"{tr['with_covariance_s']:.2f} s, noise-only {tr['noise_only_s']:.2f} s "
+          f"({tr['ok']} ok, rms error {tr['rms_error_mm']:.2e} mm)")
+
+
+if __name__ == "__main__":
+    main()

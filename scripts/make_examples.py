@@ -1,0 +1,292 @@
+"""Regenerate docs/examples: one QA report (JSON, HTML, PDF) of every report type.
+
+    .venv/bin/python scripts/make_examples.py [--out docs/examples] [--only selfcal,plan]
+
+Data are simulated with known truth (the paper's layouts, ``metrology.*.simulate``) and run
+through the real engines via the service's job runners where they exist; reports are
+rendered by ``service.reports`` exactly as the worker does. No database is used, so the
+audit head in the provenance reads "unavailable". Prints the render time of each report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pydantic import TypeAdapter  # noqa: E402
+
+from schemas.sessions import SessionUpload  # noqa: E402
+from service.reports import render_job_report, render_version_report  # noqa: E402
+from service.usecases.compute import JobContext, Outcome  # noqa: E402
+
+AUDIT = {"available": False, "reason": "example rendered outside the service (no database)"}
+NETWORK_ML = {"id": "cell-7", "name": "Wing assembly cell 7", "kind": "multilateration",
+              "tolerances": {}, "instruments": []}
+NETWORK_WM = {"id": "hall-2", "name": "Final assembly hall 2 (wMPS)", "kind": "wmps",
+              "tolerances": {"max_parameter_sigma": 0.1, "max_pdop": 4.0}, "instruments": []}
+_UPLOAD = TypeAdapter(SessionUpload)
+
+
+def _rows(a: np.ndarray) -> list:
+    return [[None if not np.isfinite(v) else float(v) for v in row] for row in a]
+
+
+def _session(upload: dict) -> tuple[Any, dict]:
+    import hashlib
+
+    raw = json.dumps(upload).encode()
+    parsed = _UPLOAD.validate_json(raw)
+    sha = hashlib.sha256(raw).hexdigest()
+    return parsed, {"id": "example-" + sha[:12], "sha256": sha, "operator": upload["operator"],
+                    "measured_at": upload["measured_at"], "uploaded_by": "examples"}
+
+
+def _meta(network: dict, kind: str) -> dict:
+    return {"network_id": network["id"], "kind": kind, "measured_at": "2026-12-01T08:00:00Z",
+            "operator": "J. Smith", "units": {"length": "mm", "angle": "rad"}}
+
+
+def _ctx(kind: str, upload: dict, network: dict, calibration: dict | None = None
+         ) -> JobContext:
+    parsed, sess = _session(upload)
+    return JobContext(job_id="job-" + sess["sha256"][:10], kind=kind, upload=parsed,
+                      network=network, session=sess, calibration=calibration)
+
+
+# --------------------------------------------------------------------------- multilateration
+def selfcal(rng: np.random.Generator) -> tuple[JobContext, Outcome, dict]:
+    """4 stations (the paper's Table 1 layout) x 20 targets, sigma 1 µm, one blunder."""
+    from metrology.multilateration.simulate import (
+        paper_layout,
+        perturb,
+        random_targets,
+        simulate_lengths,
+    )
+    from service.usecases.runners.multilateration import run_selfcal
+
+    S, H = paper_layout()
+    T = random_targets(20, rng)
+    L, _ = simulate_lengths(S, H, T, 0.001, rng)
+    L[7, 2] += 0.015  # a gross error for data snooping to find
+    L[11, 0] = np.nan  # a broken beam: missing, not zero
+    nominal = perturb(S, 100.0, rng)
+    up = {**_meta(NETWORK_ML, "multilateration.selfcal"),
+          "instruments": [{"id": f"B{i + 1}", "serial": f"LTI-00{40 + i}",
+                           "model": "tracking interferometer"} for i in range(4)],
+          "data": {"stations": [{"id": f"B{i + 1}", "nominal": [float(v) for v in nominal[i]]}
+                                for i in range(4)],
+                   "lengths": _rows(L), "sigma": 0.001,
+                   "options": {"reject_outliers": True, "monte_carlo_trials": 200, "seed": 7}}}
+    ctx = _ctx("multilateration.selfcal", up, NETWORK_ML)
+    outcome = run_selfcal(ctx)
+    return ctx, outcome, {"truth_stations": S}
+
+
+def version_dict(ctx: JobContext, outcome: Outcome, number: int, status: str = "candidate"
+                 ) -> dict:
+    """The fields a stored calibration version has (as the registry writes them)."""
+    c = outcome.calibration
+    return {"id": f"ver-{number:04d}", "network_id": ctx.network["id"], "number": number,
+            "status": status, "kind": c.kind, "job_id": ctx.job_id,
+            "parameters": c.parameters, "parameter_names": c.parameter_names,
+            "covariance": np.asarray(c.covariance), "datum": c.datum,
+            "variance_factor": c.variance_factor, "dof": c.dof,
+            "residual_stats": c.residual_stats,
+            "inputs": [{"session_id": ctx.session["id"], "sha256": ctx.session["sha256"]}],
+            "solver": {"software": "lvmcal", "version": "0.1.0", **c.solver},
+            "content_sha256": f"{number:064x}",
+            "created_at": datetime(2026, 1 + 2 * number, 1, tzinfo=UTC).isoformat()}
+
+
+def measure(rng: np.random.Generator, calib_version: dict, n_points: int = 400
+            ) -> tuple[JobContext, Outcome]:
+    from metrology.multilateration.simulate import exact_lengths
+    from service.usecases.runners.multilateration import run_measure
+
+    p = calib_version["parameters"]
+    S, H = np.array(p["stations"]), np.array(p["home"])
+    X = rng.uniform([200, 200, 700], [2800, 2800, 3300], (n_points, 3))
+    L, _ = exact_lengths(S, H, X)
+    L = L + rng.normal(0, 0.001, L.shape)
+    L[5, 1] = np.nan
+    L[17, :2] = np.nan  # unsolvable: 2 of 4 lengths missing
+    refs = [{"index": i, "coordinates": [float(v) for v in X[i] + rng.normal(0, 0.004, 3)],
+             "uncertainty": 0.005} for i in (0, 40, 80, 120, 160)]
+    up = {**_meta(NETWORK_ML, "multilateration.measure"),
+          "reference_artefacts": [{"id": "CP-set-3", "kind": "control_points",
+                                   "certificate": "DKD-2026-118", "uncertainty": 0.005}],
+          "data": {"calibration_version": calib_version["number"],
+                   "station_ids": p["station_ids"], "lengths": _rows(L), "sigma": 0.001,
+                   "point_ids": [f"P{i:04d}" for i in range(n_points)],
+                   "reference_points": refs}}
+    ctx = _ctx("multilateration.measure", up, NETWORK_ML,
+               calibration={k: calib_version[k] for k in ("id", "number", "status", "parameters",
+                                                          "parameter_names", "datum",
+                                                          "variance_factor", "dof",
+                                                          "covariance", "content_sha256")})
+    return ctx, run_measure(ctx)
+
+
+def plan(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
+    from metrology.multilateration.simulate import paper_layout, random_targets
+    from service.usecases.runners.multilateration import run_plan
+
+    S, _ = paper_layout()
+    T = random_targets(20, rng)
+    up = {**_meta(NETWORK_ML, "multilateration.plan"),
+          "data": {"stations": [{"id": f"B{i + 1}", "nominal": [float(v) for v in S[i]]}
+                                for i in range(4)],
+                   "targets": [[float(v) for v in t] for t in T], "sigma": 0.001,
+                   "volume": {"min": [0, 0, 500], "max": [3000, 3000, 3500], "step": 300}}}
+    ctx = _ctx("multilateration.plan", up, NETWORK_ML)
+    try:
+        return ctx, run_plan(ctx)
+    except TypeError as exc:  # runner and engine signatures out of step: call the engine
+        print(f"planning: runner failed ({exc}); calling plan_layout directly")
+        from metrology.multilateration import plan_layout
+
+        res = plan_layout(S, T, 0.001, volume=(np.array([0.0, 0, 500]),
+                                                np.array([3000.0, 3000, 3500])))
+        result = {**res.to_dict(), "station_ids": [f"B{i + 1}" for i in range(4)],
+                  "units": {"length": "mm", "angle": "rad"}}
+        return ctx, Outcome(result=result, summary={})
+
+
+# --------------------------------------------------------------------------- output
+def write(out: Path, name: str, report: dict, artifacts: list) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(report, indent=1, ensure_ascii=False) + "\n")
+    for fname, _media, content in artifacts:
+        ext = fname.rsplit(".", 1)[-1]
+        if ext != "json":
+            (out / f"{name}.{ext}").write_bytes(content)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "examples")
+    ap.add_argument("--only", default="", help="comma-separated subset of report names")
+    args = ap.parse_args(argv)
+    only = {s for s in args.only.split(",") if s}
+    rng = np.random.default_rng(20261201)
+    done: dict[str, float] = {}
+
+    def job(name: str, ctx: JobContext, outcome: Outcome) -> dict:
+        t = time.perf_counter()
+        report, artifacts = render_job_report(ctx, outcome, audit=AUDIT)
+        done[name] = time.perf_counter() - t
+        write(args.out, name, report, artifacts)
+        return report
+
+    ctx_sc, out_sc, _truth = selfcal(rng)
+    if not only or "selfcal" in only:
+        job("selfcal", ctx_sc, out_sc)
+    v1 = version_dict(ctx_sc, out_sc, 1, status="active")
+    if not only or "measurement" in only:
+        job("measurement", *measure(rng, v1))
+    if not only or "planning" in only:
+        job("planning", *plan(rng))
+    if not only or "version" in only:
+        history = [v1]
+        # two later recalibrations of the same cell: station 3 settles by ~40 µm
+        for number, shift in ((2, 0.0), (3, 0.04)):
+            ctx2, out2, _ = selfcal(np.random.default_rng(number))
+            if shift:
+                out2.calibration.parameters["stations"][2][0] += shift
+            history.append(version_dict(ctx2, out2, number,
+                                        status="candidate" if number == 3 else "superseded"))
+        t = time.perf_counter()
+        report, artifacts = render_version_report(history[-1], history, network=NETWORK_ML,
+                                                  audit=AUDIT)
+        done["version"] = time.perf_counter() - t
+        write(args.out, "version", report, artifacts)
+    for wname, fn in (("wmps_orientation", wmps_orientation), ("wmps_measurement",
+                                                                 wmps_measurement)):
+        if not only or wname in only:
+            got = fn(np.random.default_rng(5))
+            if got is None:
+                print(f"{wname}: skipped (engine or runner not available)")
+                continue
+            job(wname, *got)
+    for name, secs in done.items():
+        print(f"{name:18s} {secs:6.2f} s  -> {args.out}/{name}.{{json,html,pdf}}")
+    return 0
+
+
+def _wmps_ctx(kind: str, calibration: dict | None = None) -> JobContext:
+    """A context for wMPS jobs (no wMPS runner yet: the engine is called directly)."""
+    import hashlib
+
+    sha = hashlib.sha256(kind.encode()).hexdigest()
+    up = type("Upload", (), {"instruments": [], "reference_artefacts": [], "data": None})()
+    return JobContext(job_id="job-" + sha[:10], kind=kind, upload=up, network=NETWORK_WM,
+                      session={"id": "example-" + sha[:12], "sha256": sha,
+                               "operator": "J. Smith", "measured_at": "2026-12-01T08:00:00Z",
+                               "uploaded_by": "examples"}, calibration=calibration)
+
+
+def wmps_orientation(rng: np.random.Generator) -> tuple[JobContext, Outcome] | None:
+    """4 transmitters, 12 control points + 20 free receivers (engine called directly)."""
+    try:
+        from metrology.wmps.orientation import calibrate_orientation
+        from metrology.wmps.simulate import calibration_scenario
+    except ImportError:
+        return None
+    sc = calibration_scenario(rng, n_transmitters=4, n_control=12, n_free=20)
+    theta = sc.theta.copy()
+    theta[3, 1, 0] += 2e-4  # a blunder for data snooping
+    res = calibrate_orientation(sc.transmitters_nominal, theta, sc.sigma, control=sc.control,
+                                transmitter_ids=[f"T{i + 1}" for i in range(4)])
+    result = {**res.to_dict(), "transmitter_ids": [f"T{i + 1}" for i in range(4)]}
+    return _wmps_ctx("wmps.orientation"), Outcome(result=result, summary={})
+
+
+def wmps_measurement(rng: np.random.Generator) -> tuple[JobContext, Outcome] | None:
+    """The paper's set-up: 2 transmitters, 3 reference regions, dynamic weights."""
+    try:
+        from metrology.wmps.positioning import position
+        from metrology.wmps.simulate import paper_scenario
+    except ImportError:
+        return None
+    sc = paper_scenario(rng, n_points=60)
+    res = position(sc.transmitters, sc.theta, method="angle-dynamic", references=sc.references)
+    X = np.asarray(res.positions)
+    ref_idx = [0, 1, 2, 3, 4]
+    checks = []
+    for i in ref_idx:  # the paper checks 5 points against a laser tracker (u = 0.01 mm)
+        e = X[i] - sc.points[i]
+        c = np.asarray(res.covariance[i]) + 0.01**2 * np.eye(3)
+        nrm = float(np.linalg.norm(e))
+        u = float(np.sqrt(e @ c @ e) / nrm)
+        checks.append({"index": i, "id": f"Q{i + 1}", "error": e.tolist(), "error_norm": nrm,
+                       "expanded_uncertainty": 2 * u, "en": nrm / (2 * u)})
+    refs = sc.references
+    result = {**res.to_dict(), "transmitter_ids": ["T1", "T2"],
+              "calibration_version": {"id": "ver-w0001", "number": 1},
+              "references": {"ids": ["A", "B", "C"], "positions": refs.positions.tolist(),
+                             "sigma": C_json(refs.sigma)},
+              "reference_checks": checks}
+    cal = {"id": "ver-w0001", "number": 1, "status": "active",
+           "parameters": {"transmitters": [t.to_dict() for t in sc.transmitters],
+                          "transmitter_ids": ["T1", "T2"]}, "content_sha256": "w" * 0 + "1" * 64}
+    return _wmps_ctx("wmps.measure", cal), Outcome(result=result, summary={})
+
+
+def C_json(a: np.ndarray) -> list:
+    from service.reports.checks import jsonable
+
+    return jsonable(np.asarray(a))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -34,7 +34,6 @@ from service.registry.versions import (
     verify_content,
     versions_with_covariance,
 )
-from service.usecases.errors import NotFound
 
 RECORD_TYPE = "lvmcal.calibration-record"
 RECORD_SCHEMA = 1
@@ -137,27 +136,19 @@ def _session_meta(db: Session, ref: dict[str, Any]) -> dict[str, Any]:
             "uploaded_by": sess.uploaded_by if sess else None}
 
 
-def render_version_documents(db: Session, v: CalibrationVersion, *, pdf: bool = True
-                             ) -> list[tuple[str, str, bytes]]:
-    """Render a version's report (JSON, HTML and, if ``pdf``, PDF) with its drift history."""
-    try:
-        from service.reports import render_version_report
-    except ImportError as exc:
-        raise NotFound(f"version {v.number} has no stored report and no report renderer is "
-                       "installed", reason="no_report") from exc
+def version_report_inputs(db: Session, v: CalibrationVersion) -> dict[str, Any]:
+    """Everything :func:`service.reports.render_version_report` needs, read from the db."""
     history = [version_dict(h) for h in versions_with_covariance(db, v.network_id)
                if h.kind == v.kind and h.number <= v.number]
     net = db.get(Network, v.network_id)
     head = chain_head(db)
     this = version_dict(v)
     this["inputs"] = [_session_meta(db, i) for i in v.inputs]
-    _report, artifacts = render_version_report(
-        this, history,
-        network={"id": net.id, "name": net.name, "kind": net.kind,
-                 "tolerances": net.tolerances, "instruments": net.instruments},
-        audit={"available": True, "seq": int(head.seq), "hash": head.hash, "verified": False},
-        pdf=pdf)
-    return artifacts
+    return {"version": this, "history": history,
+            "network": {"id": net.id, "name": net.name, "kind": net.kind,
+                        "tolerances": net.tolerances, "instruments": net.instruments},
+            "audit": {"available": True, "seq": int(head.seq), "hash": head.hash,
+                      "verified": False}}
 
 
 def versions_missing_reports(db: Session, older_than: datetime, limit: int = 10) -> list[str]:
@@ -171,13 +162,24 @@ def versions_missing_reports(db: Session, older_than: datetime, limit: int = 10)
     return list(db.execute(stmt).scalars())
 
 
-def store_version_documents(db: Session, version_id: str) -> int:
-    """Render and store a version's report artifacts once (idempotent); returns how many."""
-    if version_artifacts(db, version_id):
-        return 0
-    v = db.get(CalibrationVersion, version_id)
-    artifacts = render_version_documents(db, v)
-    for name, media_type, content in artifacts:
-        db.add(Artifact(calibration_version_id=v.id, name=name, media_type=media_type,
-                        content=content, sha256=hashlib.sha256(content).hexdigest()))
+def store_version_documents(version_id: str) -> int:
+    """Render and store a version's report artifacts once (idempotent); returns how many.
+
+    Reads, renders and writes in three steps so no database lock is held while rendering.
+    """
+    from service.db.engine import unit_of_work
+    from service.reports import render_version_report
+
+    with unit_of_work() as db:
+        if version_artifacts(db, version_id):
+            return 0
+        inputs = version_report_inputs(db, db.get(CalibrationVersion, version_id))
+    _report, artifacts = render_version_report(**inputs)
+    with unit_of_work() as db:
+        if version_artifacts(db, version_id):  # another worker was quicker
+            return 0
+        for name, media_type, content in artifacts:
+            db.add(Artifact(calibration_version_id=version_id, name=name,
+                            media_type=media_type, content=content,
+                            sha256=hashlib.sha256(content).hexdigest()))
     return len(artifacts)

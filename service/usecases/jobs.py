@@ -204,8 +204,7 @@ def _store_version_report(version_id: str) -> None:
     from service.registry.export import store_version_documents
 
     try:
-        with unit_of_work() as db:
-            store_version_documents(db, version_id)
+        store_version_documents(version_id)
     except Exception:
         log.exception("could not render the report of calibration version %s", version_id)
 

@@ -117,3 +117,31 @@ def test_version_report_is_backfilled_when_the_worker_died_before_rendering(clie
     r = client.get(f"/v1/networks/{network}/versions/1/report.json")
     assert r.status_code == 200 and r.json()["report_type"] == "calibration_version"
     assert r.json()["title"].startswith("Calibration version 1")
+
+
+def test_layout_planning_job_compares_layouts(client, network):
+    """Planning needs no data: the nominal layout predicts smaller sigmas than a flat one."""
+    from tests.support.sessions import NOMINAL_STATIONS
+
+    rng = np.random.default_rng(5)
+    targets = (np.array([0, 0, 500.0]) + 3000 * rng.random((20, 3))).tolist()
+
+    def plan(stations) -> dict:
+        body = {"network_id": network, "kind": "multilateration.plan",
+                "measured_at": "2026-12-01T08:00:00Z", "operator": "planner",
+                "data": {"stations": [{"id": f"B{i + 1}", "nominal": list(map(float, p))}
+                                      for i, p in enumerate(stations)],
+                         "targets": targets, "sigma": 0.001,
+                         "volume": {"min": [0, 0, 500], "max": [3000, 3000, 3500],
+                                    "step": 500}}}
+        job = _run(client, body)
+        assert job["status"] == "succeeded", job
+        return client.get(f"/v1/jobs/{job['id']}/result").json()["result"]
+
+    nominal = plan(NOMINAL_STATIONS)
+    shallow = NOMINAL_STATIONS.copy()
+    shallow[3, 2] = -20.0  # B4 close to the plane of B1..B3 (Table 2: z4 -> 0)
+    flat = plan(shallow)
+    assert flat["sum_of_variances"] > 5 * nominal["sum_of_variances"]
+    assert nominal["pdop_map"] is not None and nominal["pdop_threshold"] == 1.5275
+    assert client.get(f"/v1/networks/{network}/versions").json()["items"] == []  # no version

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from schemas.networks import NetworkCreate
+from schemas.networks import NetworkCreate, Tolerances
 from service.audit import append_event
 from service.db.models import Network
 from service.usecases.errors import Conflict, NotFound, Unprocessable
@@ -45,3 +48,19 @@ def list_networks(db: Session, *, limit: int, after: str | None) -> list[Network
     if after:
         stmt = stmt.where(Network.id > after)
     return list(db.execute(stmt).scalars())
+
+
+def set_tolerances(db: Session, network_id: str, tolerances: Tolerances, actor: str) -> Network:
+    """Replace a network's QA tolerances (used by reports rendered from now on); audited."""
+
+    def digest(d: dict) -> str:
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    net = get_network(db, network_id, for_update=True)
+    before = dict(net.tolerances or {})
+    net.tolerances = tolerances.model_dump()
+    append_event(db, actor=actor, action="network.tolerances_changed", subject_type="network",
+                 subject_id=net.id, network_id=net.id, before_sha256=digest(before),
+                 after_sha256=digest(net.tolerances),
+                 details={"before": before, "after": net.tolerances})
+    return net

@@ -143,3 +143,18 @@ def test_openapi_publishes_upload_schema_and_examples(client):
     assert "SessionUpload" in spec["components"]["schemas"]
     assert "example" in spec["paths"]["/v1/sessions"]["post"]["requestBody"]["content"][
         "application/json"]
+
+
+def test_tolerances_are_configurable_by_a_reviewer_and_audited(client, network):
+    body = {"max_parameter_sigma": 0.02, "max_pdop": 2.5}
+    r = client.put(f"/v1/networks/{network}/tolerances", json=body)
+    assert r.status_code == 403 and r.json()["errors"] == []
+    r = client.put(f"/v1/networks/{network}/tolerances", json=body,
+                   headers={"X-Actor": "rita", "X-Roles": "reviewer"})
+    assert r.status_code == 200 and r.json()["tolerances"]["max_pdop"] == 2.5
+    r = client.put(f"/v1/networks/{network}/tolerances", json={"max_pdop": -1},
+                   headers={"X-Actor": "rita", "X-Roles": "reviewer"})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "max_pdop"
+    with unit_of_work() as db:
+        actions = list(db.execute(select(AuditEvent.action)).scalars())
+    assert actions.count("network.tolerances_changed") == 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Query, Response, status
 from sqlalchemy.orm import Session
 
-from schemas.networks import NetworkCreate, NetworkList, NetworkOut
+from schemas.networks import NetworkCreate, NetworkList, NetworkOut, Tolerances
 from service.api.deps import db_session
 from service.security import Actor, current_actor
 from service.usecases import networks as uc
@@ -34,3 +34,13 @@ def list_networks(limit: int = Query(50, ge=1, le=500), cursor: str | None = Non
 @router.get("/{network_id}", response_model=NetworkOut, summary="Get a network")
 def get_network(network_id: str, db: Session = Depends(db_session)) -> NetworkOut:
     return NetworkOut.model_validate(uc.get_network(db, network_id), from_attributes=True)
+
+
+@router.put("/{network_id}/tolerances", response_model=NetworkOut,
+            summary="Replace the network's QA tolerances (reviewer role)")
+def put_tolerances(network_id: str, body: Tolerances, db: Session = Depends(db_session),
+                   actor: Actor = Depends(current_actor)) -> NetworkOut:
+    actor.require("reviewer")
+    net = uc.set_tolerances(db, network_id, body, actor.name)
+    db.commit()
+    return NetworkOut.model_validate(net, from_attributes=True)

@@ -5,6 +5,7 @@
     lvmcal worker           embedded job runner (polls the database)
     lvmcal migrate          alembic upgrade head
     lvmcal audit-verify     verify the audit hash chain, print its head
+    lvmcal replay NETWORK   recompute every calibration version from its stored session
     lvmcal submit FILE      upload a session JSON, wait, print the result summary
 """
 
@@ -102,6 +103,14 @@ def _audit_verify(args) -> int:
     return 0 if out["valid"] else 1
 
 
+def _replay(args) -> int:
+    from service.usecases.replay import replay_network
+
+    rows = replay_network(args.network)
+    print(json.dumps(rows, indent=2))
+    return 0 if rows and all(r["reproduced"] for r in rows) else 1
+
+
 def _submit(args) -> int:
     import httpx
 
@@ -153,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "migrate":
         migrate()
         return 0
-    return {"serve": _serve, "api": _api, "worker": _worker, "audit-verify": _audit_verify,
+    return {"serve": _serve, "api": _api, "worker": _worker, "audit-verify": _audit_verify, "replay": _replay,
             "submit": _submit}[args.cmd](args)
 
 

@@ -8,11 +8,9 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
-from pydantic import TypeAdapter
 from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
-from schemas.sessions import SessionUpload
 from service.audit import append_event
 from service.db.engine import unit_of_work
 from service.db.models import (
@@ -25,9 +23,9 @@ from service.db.models import (
     utcnow,
 )
 from service.registry.versions import NewCalibration, create_version, load_covariance
+from service.usecases.sessions import parse_upload
 
 log = logging.getLogger(__name__)
-_UPLOAD = TypeAdapter(SessionUpload)
 
 
 @dataclass
@@ -75,7 +73,8 @@ def load_context(job_id: str) -> JobContext:
                            "parameters": v.parameters, "parameter_names": v.parameter_names,
                            "datum": v.datum, "variance_factor": v.variance_factor, "dof": v.dof,
                            "covariance": load_covariance(v), "content_sha256": v.content_sha256}
-        upload = _UPLOAD.validate_json(sess.raw)
+        # dispatch on the stored media type: JSON, or multipart JSON + CSV tables
+        upload = parse_upload(sess.raw, sess.content_type)
         return JobContext(
             job_id=job.id, kind=job.kind, upload=upload,
             network={"id": net.id, "name": net.name, "kind": net.kind,

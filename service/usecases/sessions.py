@@ -7,16 +7,35 @@ Publishing the job to a queue happens only after the commit (see ``service.dispa
 from __future__ import annotations
 
 import hashlib
+from typing import Any
 
+from pydantic import TypeAdapter
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from schemas.sessions import SESSION_KINDS
+from schemas import csv_tables
+from schemas.sessions import SESSION_KINDS, SessionUpload
 from service.audit import append_event
 from service.db.models import CalibrationVersion, Job, MeasurementSession
 from service.settings import get_settings
 from service.usecases.errors import NotFound, Unprocessable
 from service.usecases.networks import get_network
+
+
+_UPLOAD: TypeAdapter[Any] = TypeAdapter(SessionUpload)
+
+
+def parse_upload(raw: bytes, content_type: str) -> Any:
+    """Validate an upload as received (or as stored): the one parser of API and worker.
+
+    ``application/json`` is validated directly; ``multipart/form-data`` (JSON envelope plus
+    CSV tables, see ``schemas.csv_tables``) is first composed into the equivalent dict, so
+    both go through the same models. Raises ``pydantic.ValidationError`` or
+    ``csv_tables.TableError``.
+    """
+    if csv_tables.is_multipart(content_type):
+        return _UPLOAD.validate_python(csv_tables.compose_session(raw, content_type))
+    return _UPLOAD.validate_json(raw)
 
 
 def resolve_calibration_version(db: Session, network_id: str, wanted: str | int,

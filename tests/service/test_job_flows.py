@@ -145,3 +145,44 @@ def test_layout_planning_job_compares_layouts(client, network):
     assert flat["sum_of_variances"] > 5 * nominal["sum_of_variances"]
     assert nominal["pdop_map"] is not None and nominal["pdop_threshold"] == 1.5275
     assert client.get(f"/v1/networks/{network}/versions").json()["items"] == []  # no version
+
+
+def test_calibration_history_replays_from_the_verbatim_sessions(client, network):
+    from service.usecases.replay import replay_network
+    from tests.support.tamper import tamper
+
+    rng = np.random.default_rng(8)
+    for _ in range(2):
+        st, home, tg = selfcal_truth(rng, m=15)
+        job = _run(client, selfcal_upload(network, relative_lengths(st, home, tg, 0.001, rng),
+                                          0.001, nominal=st))
+        assert job["status"] == "succeeded"
+    wm = client.post("/v1/networks", json={"id": "wm", "name": "w", "kind": "wmps"})
+    assert wm.status_code == 201
+    assert _run(client, orientation_upload("wm", seed=2)[1])["status"] == "succeeded"
+    rows = replay_network(network) + replay_network("wm")
+    assert [r["number"] for r in rows] == [1, 2, 1]
+    assert all(r["inputs_intact"] and r["reproduced"] for r in rows), rows
+    # a stored session whose bytes were changed behind the guards is caught
+    tamper("sessions", "UPDATE sessions SET raw = :b WHERE id = (SELECT id FROM sessions "
+           "WHERE network_id = :n ORDER BY uploaded_at LIMIT 1)", b=b"{}", n=network)
+    first = replay_network(network)[0]
+    assert not first["inputs_intact"] and not first["reproduced"]
+
+
+def test_stored_sessions_cannot_be_changed_or_deleted(client, network):
+    import pytest
+    from sqlalchemy import text
+    from sqlalchemy.exc import DBAPIError
+
+    from service.db.engine import unit_of_work
+
+    rng = np.random.default_rng(3)
+    st, home, tg = selfcal_truth(rng, m=12)
+    body = selfcal_upload(network, relative_lengths(st, home, tg, 0.001, rng), 0.001)
+    sid = client.post("/v1/sessions", json=body).json()["session_id"]
+    for sql in ("UPDATE sessions SET raw = :b WHERE id = :i",
+                "UPDATE sessions SET sha256 = 'x' WHERE id = :i",
+                "DELETE FROM sessions WHERE id = :i"):
+        with pytest.raises(DBAPIError, match="verbatim"), unit_of_work() as db:
+            db.execute(text(sql), {"b": b"{}", "i": sid})

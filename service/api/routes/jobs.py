@@ -4,22 +4,22 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
 from fastapi.responses import JSONResponse
-from pydantic import TypeAdapter, ValidationError
+from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
+from schemas.csv_tables import TableError, is_multipart
 from schemas.jobs import JobOut, JobResultOut, SessionAccepted
-from schemas.sessions import SessionUpload
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem, validation_errors
-from service.db.models import Job, JobResult
+from service.db.models import Job, JobResult, MeasurementSession
 from service.dispatch import publish_job
 from service.security import Actor, current_actor
 from service.usecases import jobs as jobs_uc
 from service.usecases import sessions as sessions_uc
 
 router = APIRouter(tags=["sessions and jobs"])
-_UPLOAD = TypeAdapter(SessionUpload)
+_CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
 
 UPLOAD_EXAMPLE = {
     "network_id": "cell-7", "kind": "multilateration.selfcal",
@@ -45,9 +45,21 @@ def job_out(job: Job) -> JobOut:
 @router.post(
     "/sessions", status_code=status.HTTP_202_ACCEPTED, response_model=SessionAccepted,
     summary="Upload a measurement session; its job is queued",
-    openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"$ref": "#/components/schemas/SessionUpload"},
-        "example": UPLOAD_EXAMPLE}}}},
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/SessionUpload"},
+                             "example": UPLOAD_EXAMPLE},
+        "multipart/form-data": {
+            "schema": {"type": "object", "required": ["session"], "properties": {
+                "session": {"type": "string", "description": "The JSON envelope; table fields "
+                            "sent as CSV parts are omitted."},
+                **{name: {"type": "string", "format": "binary",
+                          "description": f"CSV table filling data.{name}"}
+                   for name in ("lengths", "absolute")},
+                "angles": {"type": "string", "format": "binary",
+                           "description": "CSV table filling data.receivers[].angles"}}},
+            "encoding": {"session": {"contentType": "application/json"},
+                         **{n: {"contentType": "text/csv"}
+                            for n in ("lengths", "absolute", "angles")}}}}}},
     responses={422: {"description": "Invalid upload (RFC 9457 problem)"},
                413: {"description": "Body too large"}},
 )
@@ -56,20 +68,33 @@ async def upload_session(request: Request, response: Response,
                          db: Session = Depends(db_session),
                          actor: Actor = Depends(current_actor)):
     raw = await request.body()
-    ctype = request.headers.get("content-type", "").split(";")[0].strip()
-    if ctype != "application/json":
-        return problem(415, "Unsupported media type", detail="send application/json",
-                       instance=request.url.path, type_=TYPE_BASE + "media_type",
+    header = request.headers.get("content-type", "").strip()
+    ctype = header.split(";")[0].strip().lower()
+    if ctype == "application/json":
+        stored_type = ctype
+    elif is_multipart(header):
+        if len(header) > _CONTENT_TYPE_MAX:
+            return problem(422, "Invalid session", instance=request.url.path,
+                           detail=f"Content-Type longer than {_CONTENT_TYPE_MAX} characters",
+                           type_=TYPE_BASE + "validation",
+                           errors=[{"field": "Content-Type", "reason": "too_long",
+                                    "message": "use a boundary of at most 70 characters"}])
+        stored_type = header  # with its boundary: the stored body is parsed again from it
+    else:
+        return problem(415, "Unsupported media type",
+                       detail="send application/json, or multipart/form-data with a 'session' "
+                       "JSON part and CSV table parts", instance=request.url.path,
+                       type_=TYPE_BASE + "media_type",
                        errors=[{"field": "Content-Type", "reason": "unsupported",
                                 "message": f"got {ctype or 'none'}"}])
     try:
-        upload = _UPLOAD.validate_json(raw)
-    except ValidationError as exc:
-        errs = validation_errors(exc.errors())
+        upload = sessions_uc.parse_upload(raw, stored_type)
+    except (ValidationError, TableError) as exc:
+        errs = exc.errors if isinstance(exc, TableError) else validation_errors(exc.errors())
         return problem(422, "Invalid session", instance=request.url.path, errors=errs,
                        detail="; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
                        type_=TYPE_BASE + "validation")
-    sess, job, created = sessions_uc.submit_session(db, upload, raw, ctype, actor.name,
+    sess, job, created = sessions_uc.submit_session(db, upload, raw, stored_type, actor.name,
                                                     idempotency_key)
     db.commit()
     if created:

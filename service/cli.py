@@ -162,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "migrate":
         migrate()
         return 0
-    return {"serve": _serve, "api": _api, "worker": _worker, "audit-verify": _audit_verify, "replay": _replay,
-            "submit": _submit}[args.cmd](args)
+    return {"serve": _serve, "api": _api, "worker": _worker, "audit-verify": _audit_verify,
+            "replay": _replay, "submit": _submit}[args.cmd](args)
 
 
 if __name__ == "__main__":

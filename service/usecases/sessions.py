@@ -21,7 +21,6 @@ from service.settings import get_settings
 from service.usecases.errors import NotFound, Unprocessable
 from service.usecases.networks import get_network
 
-
 _UPLOAD: TypeAdapter[Any] = TypeAdapter(SessionUpload)
 
 

@@ -5,9 +5,11 @@ Run:  .venv/bin/python bench/bench_multilateration.py [--quick]
 Every figure is measured in the same run as its baseline (same data, same start values):
 
 1. one 4-station x 20-target self-calibration (Table 1 setup, starts truth +- 200 mm)
-   vs scipy.optimize.least_squares (method "lm", MINPACK, the fastest of its methods here)
-   with an analytic dense Jacobian;
-2. 1000 Monte Carlo trials (GUM S1) batched vs a Python loop of least_squares;
+   vs a straightforward scipy.optimize.least_squares calibration of the same problem from
+   the same start values (method "lm", MINPACK, the fastest of its methods here, analytic
+   vectorised Jacobian, plus its start targets and the covariance s0^2 (J^T J)^-1);
+2. 1000 Monte Carlo trials (GUM S1) batched vs a Python loop of those calibrations (fair:
+   each from the start values; strict: each least_squares started at the solution);
 3. 8 stations x 10,000 targets with the full covariance of the system parameters vs
    least_squares with ``jac_sparsity`` (finite differences grouped by sparsity, lsmr) plus
    a sparse LU for the covariance;
@@ -30,10 +32,9 @@ from scipy.sparse.linalg import splu
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from metrology.adjustment.schur import schur_lm
 from metrology.multilateration import SelfCalOptions, self_calibrate, trilaterate
+from metrology.multilateration._fast import FastProblem, fast_lm
 from metrology.multilateration.model import (
-    Model,
     frame_321,
     free_columns,
     linear_trilateration,
@@ -53,9 +54,13 @@ SIGMA = 0.001
 
 # --------------------------------------------------------------------------- baseline model
 def _baseline_fun(n, m, L, cols, sparse_jac=False):
-    """Residual and Jacobian of the same problem for least_squares: x = [theta, targets]."""
+    """Residual and analytic Jacobian of the same problem for least_squares:
+    x = [theta, targets], residuals (computed - observed) / sigma over the present readings.
+    The Jacobian is assembled with vectorised numpy (no Python loop over targets)."""
     p = len(cols)
     valid = np.isfinite(L)
+    ar = np.arange(n)
+    am = np.arange(m)
 
     def unpack_x(x):
         q = np.zeros(3 * n + 3)
@@ -73,63 +78,90 @@ def _baseline_fun(n, m, L, cols, sparse_jac=False):
     def jac(x):
         S, H, T = unpack_x(x)
         dT = T[:, None] - S[None]
-        d = np.linalg.norm(dT, axis=-1)
-        u = dT / d[..., None]
+        u = dT / np.linalg.norm(dT, axis=-1)[..., None]
         u0 = (H - S) / np.linalg.norm(H - S, axis=-1)[:, None]
-        J = np.zeros((m, n, p + 3 * m))
         Jq = np.zeros((m, n, n + 1, 3))
-        ar = np.arange(n)
         Jq[:, ar, ar, :] = u0[None] - u
         Jq[:, :, n, :] = -u0[None]
-        J[:, :, :p] = Jq.reshape(m, n, -1)[:, :, cols]
-        for j in range(m):  # straightforward dense Jacobian
-            J[j, :, p + 3 * j:p + 3 * j + 3] = u[j]
+        Jt = np.zeros((m, n, m, 3))
+        Jt[am[:, None], ar[None, :], am[:, None], :] = u
+        J = np.concatenate([Jq.reshape(m, n, -1)[:, :, cols], Jt.reshape(m, n, -1)], axis=-1)
         return J[valid] / SIGMA
 
     return fun, jac
 
 
 def _start(S_true, H_true, L, rng, amount):
-    """Same start values for both solvers: perturbed stations/home in the 321 frame and
-    targets trilaterated from them."""
+    """Same start values for both solvers: perturbed stations/home (the paper's truth +-
+    amount) and, for the baseline, their 321-frame form with targets trilaterated."""
     nom = perturb(S_true, amount, rng)
     h0 = perturb(H_true, amount, rng)
+    S0, H0, T0 = _baseline_start(nom, h0, L)
+    return nom, h0, S0, H0, T0
+
+
+def _baseline_start(nom, h0, L):
+    """The baseline's own start-value step (timed with it): 321 frame and targets by
+    linear trilateration from the start layout, as self_calibrate does."""
     R, t = frame_321(nom)
     S0 = (nom - t) @ R.T
     H0 = (h0 - t) @ R.T
     rho = L + np.linalg.norm(H0 - S0, axis=1)
     T0 = linear_trilateration(S0, rho, H0[None])
-    return nom, h0, S0, H0, T0
+    return S0, H0, T0
+
+
+def _baseline_calibration(L, nom, h0, cols, n=4, with_covariance=True):
+    """One straightforward least_squares calibration: start values, MINPACK LM with the
+    analytic Jacobian (xtol 1e-10 as self_calibrate's default step tolerance, ftol 1e-12),
+    and the covariance s0^2 (J^T J)^-1 of the system parameters from its Jacobian."""
+    m = L.shape[0]
+    S0, H0, T0 = _baseline_start(nom, h0, L)
+    x0 = np.concatenate([pack(S0, H0)[cols], T0.ravel()])
+    fun, jac = _baseline_fun(n, m, L, cols)
+    res = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-10, ftol=1e-12)
+    cov = None
+    if with_covariance:
+        J = res.jac
+        dof = J.shape[0] - J.shape[1]
+        s02 = 2 * res.cost / dof
+        cov = np.linalg.inv(J.T @ J)[:len(cols), :len(cols)] * s02  # J is in units of sigma
+    return res, cov
 
 
 def bench_single(repeats: int) -> dict:
     S, H = paper_layout()
     cols = free_columns(4, "321")
-    t_ours = t_core = t_base = 0.0
-    agree = 0.0
+    t_ours = t_core = t_base = t_home = 0.0
+    agree = sig_agree = 0.0
     for k in range(repeats):
         rng = np.random.default_rng(k)
         T = random_targets(20, rng)
         L, _ = exact_lengths(S, H, T)
         L = L + SIGMA * rng.standard_normal(L.shape)
         nom, h0, S0, H0, T0 = _start(S, H, L, rng, 200.0)
-        x0 = np.concatenate([pack(S0, H0)[cols], T0.ravel()])
-        fun, jac = _baseline_fun(4, 20, L, cols)
         t = time.perf_counter()
-        base = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+        base, cov_base = _baseline_calibration(L, nom, h0, cols)
         t_base += time.perf_counter() - t
         t = time.perf_counter()
         res = self_calibrate(L, SIGMA, nominal=nom, home=h0)
         t_ours += time.perf_counter() - t
-        model = Model(L, 4, False, np.zeros(15), cols)
         t = time.perf_counter()
-        core = schur_lm(model, x0[:9], T0, np.full(L.shape, 1 / SIGMA ** 2))
+        self_calibrate(L, SIGMA, nominal=nom)  # the service's call: home point estimated
+        t_home += time.perf_counter() - t
+        prob = FastProblem(L, np.full(L.shape, 1 / SIGMA ** 2), 4, False, cols)
+        t = time.perf_counter()
+        core = fast_lm(prob, pack(S0, H0), T0)
         t_core += time.perf_counter() - t
-        assert core.status > 0 and res.converged
+        assert core.status > 0 and res.converged and base.success
         agree = max(agree, float(np.max(np.abs(base.x[:9] - res.parameters))))
+        sig_agree = max(sig_agree, float(np.max(np.abs(
+            np.sqrt(np.diag(cov_base) / np.diag(res.covariance)) - 1))))
     return {"baseline_ms": 1e3 * t_base / repeats, "ours_ms": 1e3 * t_ours / repeats,
-            "core_ms": 1e3 * t_core / repeats, "ratio_full": t_base / t_ours,
-            "ratio_core": t_base / t_core, "max_param_diff_mm": agree}
+            "core_ms": 1e3 * t_core / repeats, "home_estimated_ms": 1e3 * t_home / repeats,
+            "ratio_full": t_base / t_ours, "ratio_core": t_base / t_core,
+            "ratio_home": t_base / t_home, "max_param_diff_mm": agree,
+            "max_sigma_rel_diff": sig_agree}
 
 
 def bench_monte_carlo(trials: int) -> dict:
@@ -146,22 +178,36 @@ def bench_monte_carlo(trials: int) -> dict:
     t = time.perf_counter()
     res = self_calibrate(L, SIGMA, nominal=nom, home=h0,
                          options=SelfCalOptions(monte_carlo_trials=trials, seed=1))
-    t_ours = time.perf_counter() - t - t_plain
-    # baseline: loop of least_squares from the solution over the same kind of perturbations
-    x_sol = np.concatenate([res0.parameters, res0.targets.ravel()])
+    t_total = time.perf_counter() - t
+    t_ours = t_total - t_plain
+    # fair baseline: each trial is one straightforward calibration of perturbed data from
+    # the same start values as the original calibration (no per-trial covariance)
     rngb = np.random.default_rng(2)
     vals = []
     t = time.perf_counter()
     for _ in range(trials):
         Ls = L + SIGMA * rngb.standard_normal(L.shape)
+        b, _cov = _baseline_calibration(Ls, nom, h0, cols, with_covariance=False)
+        vals.append(b.x[:9])
+    t_fair = time.perf_counter() - t
+    # stricter baseline: least_squares started at the solution (as our batched trials are)
+    x_sol = np.concatenate([res0.parameters, res0.targets.ravel()])
+    vals2 = []
+    t = time.perf_counter()
+    for _ in range(trials):
+        Ls = L + SIGMA * rngb.standard_normal(L.shape)
         fun, jac = _baseline_fun(4, 20, Ls, cols)
-        vals.append(least_squares(fun, x_sol, jac=jac, method="lm").x[:9])
-    t_base = time.perf_counter() - t
-    base_sig = np.std(vals, axis=0, ddof=1)
+        vals2.append(least_squares(fun, x_sol, jac=jac, method="lm", xtol=1e-10,
+                                   ftol=1e-12).x[:9])
+    t_strict = time.perf_counter() - t
     mc = res.monte_carlo
-    return {"trials": trials, "baseline_s": t_base, "ours_s": t_ours,
-            "ratio": t_base / t_ours, "mc_over_linear": mc["ratio"],
-            "baseline_over_ours_sigma": (base_sig / np.array(mc["sigmas"])).tolist()}
+    return {"trials": trials, "fair_baseline_s": t_fair, "strict_baseline_s": t_strict,
+            "ours_s": t_ours, "ours_total_s": t_total, "ratio_fair": t_fair / t_ours,
+            "ratio_strict": t_strict / t_ours, "mc_over_linear": mc["ratio"],
+            "fair_over_ours_sigma": (np.std(vals, axis=0, ddof=1)
+                                     / np.array(mc["sigmas"])).tolist(),
+            "strict_over_ours_sigma": (np.std(vals2, axis=0, ddof=1)
+                                       / np.array(mc["sigmas"])).tolist()}
 
 
 def _big_session(m: int, seed: int = 0):
@@ -256,14 +302,21 @@ def main() -> None:
     q = args.quick
     print(f"numpy {np.__version__}, cpus {os.cpu_count()}")
     single = bench_single(5 if q else 40)
-    print(f"[1] 4x20 calibration: least_squares {single['baseline_ms']:.2f} ms, "
-          f"self_calibrate {single['ours_ms']:.2f} ms (x{single['ratio_full']:.1f}), "
-          f"core Schur-LM {single['core_ms']:.2f} ms (x{single['ratio_core']:.1f}); "
-          f"max |diff| {single['max_param_diff_mm']:.1e} mm")
+    print(f"[1] 4x20 calibration: least_squares(lm) + start values + covariance "
+          f"{single['baseline_ms']:.2f} ms; self_calibrate {single['ours_ms']:.3f} ms "
+          f"(x{single['ratio_full']:.1f}); self_calibrate with the home point estimated "
+          f"{single['home_estimated_ms']:.2f} ms (x{single['ratio_home']:.1f}); core LM "
+          f"{single['core_ms']:.3f} ms (x{single['ratio_core']:.1f}); max |diff| "
+          f"{single['max_param_diff_mm']:.1e} mm, sigma rel diff "
+          f"{single['max_sigma_rel_diff']:.1e}")
     mc = bench_monte_carlo(100 if q else 1000)
-    print(f"[2] {mc['trials']} MC trials: least_squares loop {mc['baseline_s']:.2f} s, "
-          f"batched {mc['ours_s']:.3f} s (x{mc['ratio']:.0f}); MC/linear sigma "
-          f"{np.round(mc['mc_over_linear'], 3).tolist()}")
+    print(f"[2] {mc['trials']} MC trials: batched {mc['ours_s']:.4f} s "
+          f"(self_calibrate incl. MC {mc['ours_total_s']:.4f} s); fair baseline (loop of "
+          f"calibrations from the start values) {mc['fair_baseline_s']:.2f} s "
+          f"(x{mc['ratio_fair']:.0f}); strict baseline (loop from the solution) "
+          f"{mc['strict_baseline_s']:.2f} s (x{mc['ratio_strict']:.0f}); MC/linear sigma "
+          f"{np.round(mc['mc_over_linear'], 3).tolist()}; baseline/ours sigma "
+          f"{np.round(mc['fair_over_ours_sigma'], 2).tolist()}")
     for m in ((1000,) if q else (5000, 10000)):
         lg = bench_large(m)
         print(f"[3] 8 x {m} targets + covariance: least_squares(jac_sparsity) "

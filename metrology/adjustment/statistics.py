@@ -8,9 +8,10 @@ factor is s0^2 = v^T W v / dof (dimensionless; 1 when the a-priori sigmas are ri
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 
 @dataclass(frozen=True)
@@ -35,15 +36,27 @@ def global_test(vtpv: float, dof: int, alpha: float = 0.05) -> GlobalTest:
     if dof <= 0:
         return GlobalTest(float("nan"), int(dof), float(vtpv), float("nan"), float("nan"),
                           alpha, False)
-    lo = float(stats.chi2.ppf(alpha / 2, dof))
-    hi = float(stats.chi2.ppf(1 - alpha / 2, dof))
+    lo, hi = _chi2_bounds(int(dof), float(alpha))
     return GlobalTest(float(vtpv / dof), int(dof), float(vtpv), lo, hi, alpha,
                       bool(lo <= vtpv <= hi))
 
 
+@lru_cache(maxsize=256)
+def _chi2_bounds(dof: int, alpha: float) -> tuple[float, float]:
+    """chi^2(dof) quantiles alpha/2 and 1 - alpha/2 (scipy.stats.chi2.ppf evaluates the
+    same ``chdtri``; called directly and cached because the wrapper costs ~0.1 ms)."""
+    return (float(special.chdtri(dof, 1.0 - alpha / 2)),
+            float(special.chdtri(dof, alpha / 2)))
+
+
 def baarda_critical(alpha: float = 0.001) -> float:
     """Critical value of Baarda's w-test (two-sided normal quantile) for level ``alpha``."""
-    return float(stats.norm.ppf(1 - alpha / 2))
+    return _norm_quantile(1.0 - float(alpha) / 2)
+
+
+@lru_cache(maxsize=256)
+def _norm_quantile(q: float) -> float:
+    return float(special.ndtri(q))
 
 
 def standardised_residuals(v: np.ndarray, sigma: np.ndarray, redundancy: np.ndarray

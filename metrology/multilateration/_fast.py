@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.linalg import lapack
@@ -50,7 +51,7 @@ def inv3(C: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     m = C.shape[0]
     X = C.reshape(m, 9)
-    P = X[:, _ADJ]
+    P = X.take(_ADJ, axis=1)
     adj = P[:, 0] * P[:, 1]
     adj -= P[:, 2] * P[:, 3]
     det = np.einsum("mk,mk->m", X[:, :3], adj[:, ::3])
@@ -58,6 +59,40 @@ def inv3(C: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     with np.errstate(divide="ignore", invalid="ignore"):
         adj /= det[:, None]
     return adj.reshape(m, 3, 3), det, ok
+
+
+def _inv3_fast(C: np.ndarray) -> np.ndarray:
+    """:func:`inv3` without the regularity test (inside the iteration; a singular block
+    shows up as a non-finite or useless step, which the caller rejects)."""
+    m = C.shape[0]
+    X = C.reshape(m, 9)
+    P = X.take(_ADJ, axis=1)
+    adj = P[:, 0] * P[:, 1]
+    adj -= P[:, 2] * P[:, 3]
+    adj /= np.einsum("mk,mk->m", X[:, :3], adj[:, ::3])[:, None]
+    return adj.reshape(m, 3, 3)
+
+
+@lru_cache(maxsize=64)
+def _structure(n: int, cols: tuple[int, ...]):
+    """Index arrays of the design for n stations and estimated columns ``cols``."""
+    c = np.array(cols)
+    p = len(c)
+    st = c < 3 * n
+    nst = int(st.sum())
+    if np.any(np.diff(c) <= 0) or not st[:nst].all() or st[nst:].any():
+        raise ValueError("cols must be increasing with the home columns last")
+    st_rows = 3 + np.arange(p)[st]
+    st_i = c[st] // 3
+    st_c = c[st] % 3
+    h_c = c[~st] - 3 * n
+    h_all = bool(np.array_equal(h_c, np.arange(3)))
+    out = (c, p, st_rows, st_i, st_i * 3 + st_c, h_c, h_all, slice(3 + nst, 3 + p),
+           np.eye(p))
+    for a in out:
+        if isinstance(a, np.ndarray):
+            a.flags.writeable = False
+    return out
 
 
 @dataclass
@@ -102,72 +137,103 @@ class FastProblem:
     y (m, K) observations (relative lengths, then absolute distances if ``absolute``; NaN
     where absent), w (m, K) weights 1/sigma^2 (0 = unused slot), n stations, cols the
     estimated columns of q = [B_1..B_n, P_0] in increasing order (home columns last).
+
+    Internally the unknowns live in one state vector z = [B_1..B_n, P_1..P_m, P_0]
+    (3n + 3m + 3,) so that targets and home point share the distance computations.
     """
 
     def __init__(self, y: np.ndarray, w: np.ndarray, n: int, absolute: bool,
                  cols: np.ndarray):
         m, K = y.shape
         self.m, self.K, self.n, self.absolute = m, K, n, absolute
-        self.valid = w > 0
-        self.all_valid = bool(self.valid.all())
-        self.y0 = np.where(self.valid, y, 0.0)
+        self.valid = valid = w > 0
+        self.all_valid = all_valid = bool(valid.all())
+        self.y0 = y if all_valid else np.where(valid, y, 0.0)
         self.w = w
-        self.sw = np.sqrt(w)
-        self.swT = self.sw[:, None, :]
-        cols = np.asarray(cols)
-        self.cols = cols
-        p = len(cols)
-        self.p = p
-        pos = np.arange(p)
-        st = cols < 3 * n
-        if np.any(np.diff(cols) <= 0) or np.any(~st[:st.sum()]) or np.any(st[st.sum():]):
-            raise ValueError("cols must be increasing with the home columns last")
-        self.st_rows = 3 + pos[st]
-        self.st_i = cols[st] // 3
-        self.st_c = cols[st] % 3
-        self.h_c = cols[~st] - 3 * n
-        nh = len(self.h_c)
-        self.h_rows = slice(3 + p - nh, 3 + p)
-        self.sw_st = self.sw[:, self.st_i]
+        self.sw = sw = np.sqrt(w)
+        self.swT = sw[:, None, :]
+        self.swT_n = self.swT[:, :, :n]
+        (self.cols, self.p, self.st_rows, self.st_i, self.st_flat, self.h_c, self.h_all,
+         self.h_rows, self.eye_p) = _structure(n, tuple(int(c) for c in cols))
+        p = self.p
+        self.sw_st = sw[:, self.st_i]
         if absolute:
-            self.sw_st_abs = self.sw[:, n + self.st_i]
+            self.sw_st_abs = sw[:, n + self.st_i]
+        # z index of each estimated parameter: stations as in q, home after the targets
+        self.z_theta = np.where(self.cols < 3 * n, self.cols, self.cols + 3 * m)
+        self.z_targets = slice(3 * n, 3 * n + 3 * m)
         self.A = np.zeros((m, 3 + p + 1, K))
+        # all readings present with one weight per kind: C_j = (w_rel + w_abs) G_j
+        self.uniform_weight = 0.0
+        if all_valid:
+            wr = w[:, :n] if absolute else w
+            lo, hi = float(wr.min()), float(wr.max())
+            if lo == hi:
+                if not absolute:
+                    self.uniform_weight = lo
+                else:
+                    wa = w[:, n:]
+                    la, ha = float(wa.min()), float(wa.max())
+                    if la == ha:
+                        self.uniform_weight = lo + la
 
-    def evaluate(self, q: np.ndarray, T: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Residuals (m, K), unit vectors (m, n, 3), home unit vectors (n, 3), dead paths."""
+    # ---------------------------------------------------------------- state
+    def state(self, q: np.ndarray, T: np.ndarray) -> np.ndarray:
         n = self.n
-        S = q[:3 * n].reshape(n, 3)
-        dT = T[:, None, :] - S
+        return np.concatenate([q[:3 * n], np.asarray(T, float).reshape(-1), q[3 * n:]])
+
+    def q_of(self, z: np.ndarray) -> np.ndarray:
+        n = self.n
+        return np.concatenate([z[:3 * n], z[3 * n + 3 * self.m:]])
+
+    def targets_of(self, z: np.ndarray) -> np.ndarray:
+        return z[self.z_targets].reshape(self.m, 3)
+
+    # ---------------------------------------------------------------- model
+    def evaluate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Residuals (m, K), unit vectors station -> point (m + 1, n, 3) (last row: home),
+        distances (m + 1, n) (last row: dead paths)."""
+        n = self.n
+        S = z[:3 * n].reshape(n, 3)
+        dT = z[3 * n:].reshape(-1, 1, 3) - S
         d = np.sqrt(np.einsum("mni,mni->mn", dT, dT))
         u = dT / d[..., None]
-        d0v = q[3 * n:] - S
-        rho0 = np.sqrt(np.einsum("ni,ni->n", d0v, d0v))
-        u0 = d0v / rho0[:, None]
+        m = self.m
         if self.absolute:
-            r = self.y0 - np.concatenate([d - rho0, d], axis=1)
+            dm = d[:m]
+            r = self.y0 - np.concatenate([dm - d[m], dm], axis=1)
         else:
-            r = self.y0 - d
-            r += rho0
-        return r, u, u0, rho0
+            r = self.y0 - d[:m]
+            r += d[m]
+        return r, u, d
 
-    def design(self, r: np.ndarray, u: np.ndarray, u0: np.ndarray) -> np.ndarray:
+    def design(self, r: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Fill and return the weighted augmented design A (m, 3 + p + 1, K)."""
         n = self.n
+        m = self.m
         A = self.A
-        ut = u.transpose(0, 2, 1)
-        np.multiply(ut, self.swT[:, :, :n], out=A[:, 0:3, :n])
-        V = u0 - u
-        A[:, self.st_rows, self.st_i] = V[:, self.st_i, self.st_c] * self.sw_st
-        np.multiply(-u0.T[self.h_c], self.swT[:, :, :n], out=A[:, self.h_rows, :n])
+        um = u[:m]
+        ut = um.transpose(0, 2, 1)
+        np.multiply(ut, self.swT_n, out=A[:, 0:3, :n])
+        g = u.reshape(m + 1, -1).take(self.st_flat, axis=1)
+        gm = g[:m]
+        V = g[m] - gm
+        V *= self.sw_st
+        A[:, self.st_rows, self.st_i] = V
+        u0t = u[m].T
+        if not self.h_all:
+            u0t = u0t[self.h_c]
+        np.multiply(u0t, self.swT_n, out=A[:, self.h_rows, :n])
+        np.negative(A[:, self.h_rows, :n], out=A[:, self.h_rows, :n])
         if self.absolute:
             np.multiply(ut, self.swT[:, :, n:], out=A[:, 0:3, n:])
-            A[:, self.st_rows, n + self.st_i] = -u[:, self.st_i, self.st_c] * self.sw_st_abs
+            A[:, self.st_rows, n + self.st_i] = -gm * self.sw_st_abs
         np.multiply(r, self.sw, out=A[:, -1, :])
         return A
 
     def normals(self, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-target [C | N_ts | b_t] (m, 3, p + 2 + ...) and the summed system block."""
+        """Per-target [C | N_ts | b_t] (m, 3, 3 + p + 1) and the summed system block
+        [[N_ss, b_s], [b_s^T, v^T W v]] (p + 1, p + 1)."""
         M3 = A[:, :3] @ A.transpose(0, 2, 1)
         As = A[:, 3:].transpose(1, 0, 2).reshape(self.p + 1, -1)
         return M3, As @ As.T
@@ -176,7 +242,7 @@ class FastProblem:
         """Schur complement of the augmented normal matrix (Marquardt damping ``lam``).
 
         Returns (Cinv (m, 3, 3), X = Cinv [N_ts | b_t] (m, 3, p + 1),
-        R = [[N_red, b_red], [., v^T W v - b_t^T C^-1 b_t]] (p + 1, p + 1), ok (m,)).
+        R = [[N_red, b_red], [., v^T W v - b_t^T C^-1 b_t]] (p + 1, p + 1)).
         """
         p = self.p
         C = M3[:, :, :3]
@@ -185,11 +251,11 @@ class FastProblem:
             C.reshape(-1, 9)[:, ::4] *= 1.0 + lam
             S = S.copy()
             S.reshape(-1)[: p * (p + 2): p + 2] *= 1.0 + lam
-        Cinv, _det, okb = inv3(C)
+        Cinv = _inv3_fast(C)
         Nts = M3[:, :, 3:]
         X = Cinv @ Nts
         R = S - Nts.reshape(-1, p + 1).T @ X.reshape(-1, p + 1)
-        return Cinv, X, R, okb
+        return Cinv, X, R
 
 
 def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations: int = 100,
@@ -203,11 +269,12 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
     the start values (it may raise).
     """
     p = prob.p
-    cols = prob.cols
-    q = np.array(q0, dtype=float)
-    T = np.array(T0, dtype=float)
-    r, u, u0, rho0 = prob.evaluate(q, T)
-    A = prob.design(r, u, u0)
+    zt = prob.z_theta
+    ztg = prob.z_targets
+    sw = prob.sw
+    z = prob.state(q0, T0)
+    r, u, d = prob.evaluate(z)
+    A = prob.design(r, u)
     rw = A[:, -1, :]
     cost = float(np.vdot(rw, rw))
     history: list[tuple[int, float, float]] = [(0, cost, float("nan"))]
@@ -216,20 +283,25 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
     status = 0
     Cinv = X = R = None
     fresh = False  # Cinv, X, R are the undamped factors at the current point
-    size = max(float(np.abs(q[cols]).max()), float(np.abs(T).max()))
+    size = float(np.abs(z).max())
     it = 0
     for it in range(1, max_iterations + 1):
-        Cinv, X, R, okb = prob.reduce(M3, S, lam)
-        if it == 1 and check_start is not None:
-            check_start(R[:p, :p], okb)
-        ok = bool(okb.all())
-        if ok:
-            _c, dth, info = _dposv(R[:p, :p], R[:p, p])
-            ok = info == 0
-        if ok:
+        if it == 1:
+            Cinv, _det, okb = inv3(M3[:, :, :3])
+            Nts = M3[:, :, 3:]
+            X = Cinv @ Nts
+            R = S - Nts.reshape(-1, p + 1).T @ X.reshape(-1, p + 1)
+            if check_start is not None:
+                check_start(R[:p, :p], okb)
+        else:
+            Cinv, X, R = prob.reduce(M3, S, lam)
+        _c, dth, info = _dposv(R[:p, :p], R[:p, p])
+        if info == 0:
             dP = X[:, :, p] - X[:, :, :p] @ dth
             step = max(float(np.abs(dth).max()), float(np.abs(dP).max()))
             ok = step < np.inf
+        else:
+            ok = False
         if not ok:
             history.append((it, cost, float("nan")))
             if lam > 1e6:
@@ -238,7 +310,7 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
             lam = max(lam * 10.0, 1e-6)
             continue
         if step <= 1e-4 * size:
-            size = max(float(np.abs(q[cols]).max()), float(np.abs(T).max()))
+            size = float(np.abs(z).max())
             predicted = float(dth @ S[:p, p] + np.vdot(dP, M3[:, :, -1]))
             if step <= xtol * (xtol + size) or predicted <= ftol * cost:
                 # at the minimum (the step is at round-off level): keep the current point
@@ -246,16 +318,16 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
                 history.append((it, cost, step))
                 fresh = lam == 0.0
                 break
-        q_new = q.copy()
-        q_new[cols] += dth
-        T_new = T + dP
-        r2, u2, u02, rho02 = prob.evaluate(q_new, T_new)
-        rw2 = r2 * prob.sw
+        z_new = z.copy()
+        z_new[zt] += dth
+        z_new[ztg] += dP.reshape(-1)
+        r2, u2, d2 = prob.evaluate(z_new)
+        rw2 = r2 * sw
         cost2 = float(np.vdot(rw2, rw2))
         if cost2 <= cost:  # False for NaN
             reduction = cost - cost2
-            q, T, r, u, u0, rho0, cost = q_new, T_new, r2, u2, u02, rho02, cost2
-            A = prob.design(r, u, u0)
+            z, r, u, d, cost = z_new, r2, u2, d2, cost2
+            A = prob.design(r, u)
             M3, S = prob.normals(A)
             lam = 0.0 if lam < 1e-9 else lam * 0.1
             history.append((it, cost, step))
@@ -272,11 +344,12 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
                 status = 2
                 break
     if not fresh:
-        Cinv, X, R, _okb = prob.reduce(M3, S, 0.0)
+        Cinv, X, R = prob.reduce(M3, S, 0.0)
     if not prob.all_valid:
         r = np.where(prob.valid, r, 0.0)
-    return FastFit(q, T, r, A, Cinv, X, R[:prob.p, :prob.p], u, rho0, cost, status, it,
-                   history)
+    m = prob.m
+    return FastFit(prob.q_of(z), prob.targets_of(z).copy(), r, A, Cinv, X, R[:p, :p],
+                   u[:m], d[m], cost, status, it, history)
 
 
 @dataclass
@@ -284,7 +357,8 @@ class FastStatistics:
     """Cofactors and residual statistics at a :class:`FastFit` (sigma0 = 1).
 
     Qss (p, p); Qtt (m, 3, 3); h (m, K) diagonal of the hat matrix W J Q J^T (0 where
-    unused); rw (m, K) weighted residuals v sqrt(w); pdop (m,) of the targets.
+    unused); rw (m, K) weighted residuals v sqrt(w) (0 where unused); pdop (m,) of the
+    targets (all stations, unit weights).
     """
 
     Qss: np.ndarray
@@ -294,29 +368,120 @@ class FastStatistics:
     pdop: np.ndarray
 
 
-def fast_statistics(fit: FastFit) -> FastStatistics:
-    """Covariance blocks, hat-matrix diagonal and PDOP from the kept Schur factors."""
+def fast_statistics(prob: FastProblem, fit: FastFit) -> FastStatistics:
+    """Covariance blocks, hat-matrix diagonal and PDOP from the kept Schur factors.
+
+    Q_ss = N_red^-1 (Cholesky), Q_tt,j = C_j^-1 + E_j Q_ss E_j^T and, per observation
+    with weighted target / system rows a_t, a_s: h = a_t^T C^-1 a_t + z^T Q_ss z,
+    z = a_s - E^T a_t (the diagonal of W J Q J^T without forming J or Q).
+    """
     N = fit.Nred
     p = N.shape[0]
-    d = np.sqrt(N.diagonal())
-    Ns = N / np.multiply.outer(d, d)
-    _c, Qs, info = _dposv(Ns, np.eye(p))
-    if info != 0:
-        Qs = np.linalg.pinv(Ns)
-    Qss = Qs / np.multiply.outer(d, d)
+    _c, Qss, info = _dposv(N, prob.eye_p)
+    if info != 0:  # singular: the caller's condition test reports it
+        Qss = np.linalg.pinv(N)
     Qss = 0.5 * (Qss + Qss.T)
     E = fit.X[:, :, :p]
-    EQ = E @ Qss
-    Qtt = fit.Cinv + EQ @ E.transpose(0, 2, 1)
+    Et = E.transpose(0, 2, 1)
+    Cinv = fit.Cinv
+    Qtt = Cinv + (E @ Qss) @ Et
     A = fit.A
     at = A[:, :3]
-    Z = A[:, 3:3 + p] - E.transpose(0, 2, 1) @ at
+    Z = A[:, 3:3 + p] - Et @ at
     h = np.einsum("mpk,mpk->mk", Z, Qss @ Z)
-    h += np.einsum("mik,mik->mk", at, fit.Cinv @ at)
-    u = fit.u
-    G = u.transpose(0, 2, 1) @ u
-    Ginv, det, okg = inv3(G)
-    pd = np.sqrt(np.abs(np.einsum("mii->m", Ginv)))
-    if not okg.all():
-        pd = np.where(okg, pd, np.inf)
+    h += np.einsum("mik,mik->mk", at, Cinv @ at)
+    if prob.uniform_weight:
+        # C_j = w G_j with G_j = sum_i u u^T over all stations: PDOP from C^-1 directly
+        tr = np.einsum("mii->m", Cinv)
+        pd = np.sqrt(np.abs(tr * prob.uniform_weight))
+    else:
+        u = fit.u
+        Ginv, _det, okg = inv3(u.transpose(0, 2, 1) @ u)
+        pd = np.sqrt(np.abs(np.einsum("mii->m", Ginv)))
+        if not okg.all():
+            pd = np.where(okg, pd, np.inf)
     return FastStatistics(Qss, Qtt, h, A[:, -1, :].copy(), pd)
+
+
+def frozen_newton(y: np.ndarray, w: np.ndarray, n: int, absolute: bool, cols: np.ndarray,
+                  q: np.ndarray, T: np.ndarray, Qss: np.ndarray, E: np.ndarray,
+                  Cinv: np.ndarray, *, xtol: float = 1e-10, max_iterations: int = 8
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Re-solve N perturbed copies of one problem near its solution (Monte Carlo trials).
+
+    y (N, m, K) perturbed observations (NaN where absent), w (m, K) weights; the trials
+    start at the reference solution q (3n + 3,), T (m, 3), whose Schur factors (Qss (p, p)
+    = N_red^-1, E = C^-1 N_ts (m, 3, p), Cinv (m, 3, 3)) are *shared*: every trial iterates
+
+        x <- x + N_ref^-1 J(x)^T W r(x)
+
+    with its own exact residuals and gradient but the normal matrix frozen at the reference
+    solution (batched einsums / matmuls with shared matrices, no per-trial factorisation).
+    The fixed point is the trial's own least-squares solution (gradient zero); for the
+    small perturbations of a Monte Carlo the contraction per iteration is ~|dx| / distance
+    (1e-5 here), so 2-3 iterations reach the step tolerance ``xtol * (xtol + max|x|)``.
+    Returns (theta (N, p), targets (N, m, 3), status (N,) 1 converged / 0 not,
+    iterations (N,)).
+    """
+    Nt, m, _K = y.shape
+    cols = np.asarray(cols)
+    valid = np.isfinite(y)
+    y0 = np.where(valid, y, 0.0)
+    wv = np.where(valid, w, 0.0)
+    theta = np.broadcast_to(q[cols], (Nt, len(cols))).copy()
+    P = np.broadcast_to(T, (Nt, m, 3)).copy()
+    qf = np.broadcast_to(q, (Nt, q.size)).copy()
+    status = np.zeros(Nt, dtype=int)
+    iters = np.zeros(Nt, dtype=int)
+    size = float(max(np.abs(q[cols]).max(), np.abs(T).max()))
+    tol = xtol * (xtol + size)
+    Et = E.reshape(m * 3, -1)
+    idx = np.arange(Nt)
+    for it in range(1, max_iterations + 1):
+        qa, Pa = qf[idx], P[idx]
+        S = qa[:, :3 * n].reshape(-1, n, 3)
+        H = qa[:, 3 * n:]
+        dT = Pa[:, :, None, :] - S[:, None, :, :]
+        d = np.sqrt(np.einsum("Nmni,Nmni->Nmn", dT, dT))
+        u = dT / d[..., None]
+        d0v = H[:, None, :] - S
+        rho0 = np.sqrt(np.einsum("Nni,Nni->Nn", d0v, d0v))
+        u0 = d0v / rho0[..., None]
+        wr = y0[idx]
+        wr = wr - (d - rho0[:, None, :]) if not absolute else wr - np.concatenate(
+            [d - rho0[:, None, :], d], axis=-1)
+        wr *= wv[idx] if wv.ndim == 3 else wv
+        wrel = wr[..., :n]
+        bt = np.einsum("Nmn,Nmni->Nmi", wrel, u)
+        sr = wrel.sum(axis=1)
+        gB = u0 * sr[..., None]
+        gB -= np.einsum("Nmn,Nmni->Nni", wrel, u)
+        if absolute:
+            wab = wr[..., n:]
+            bt += np.einsum("Nmn,Nmni->Nmi", wab, u)
+            gB -= np.einsum("Nmn,Nmni->Nni", wab, u)
+        gH = -np.einsum("Nn,Nni->Ni", sr, u0)
+        gq = np.concatenate([gB.reshape(-1, 3 * n), gH], axis=1)
+        bs = gq[:, cols]
+        btf = bt.reshape(-1, m * 3)
+        bred = bs - btf @ Et
+        dth = bred @ Qss
+        dP = np.einsum("mij,Nmj->Nmi", Cinv, bt)
+        dP -= (dth @ Et.T).reshape(-1, m, 3)
+        step = np.maximum(np.abs(dth).max(axis=1), np.abs(dP).reshape(len(idx), -1).max(axis=1))
+        iters[idx] = it
+        done = step <= tol
+        status[idx[done]] = 1
+        upd = ~done
+        sel = idx[upd]
+        theta[sel] += dth[upd]
+        P[sel] += dP[upd]
+        qf[sel[:, None], cols[None, :]] = theta[sel]
+        if not np.all(np.isfinite(step)):
+            bad = ~np.isfinite(step)
+            status[idx[bad]] = 0
+            upd &= ~bad
+        idx = idx[upd]
+        if idx.size == 0:
+            break
+    return theta, P, status, iters

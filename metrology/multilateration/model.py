@@ -16,9 +16,14 @@ Observation slots per target: K = n (relative only) or 2n (relative then absolut
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from scipy.linalg import lapack
 
 from metrology.errors import GeometryError
+
+_dgesdd = lapack.dgesdd
 
 
 # --------------------------------------------------------------------------- parameters
@@ -138,31 +143,40 @@ def frame_321(stations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     handedness of the input layout is kept).
     """
     B = np.asarray(stations, float)
-    e1 = B[1] - B[0]
-    L = np.linalg.norm(e1)
-    if L <= 0:
+    # 3-vectors: plain float arithmetic (numpy's per-call cost dominates at this size)
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = B[:3].tolist()
+    ax, ay, az = x1 - x0, y1 - y0, z1 - z0
+    L = math.sqrt(ax * ax + ay * ay + az * az)
+    if not L > 0:
         raise GeometryError("stations 1 and 2 coincide: the 321 datum is undefined",
                             field="nominal", reason="degenerate_datum")
-    e1 = e1 / L
-    v = B[2] - B[0]
-    v2 = v - (v @ e1) * e1
-    h = np.linalg.norm(v2)
+    ax, ay, az = ax / L, ay / L, az / L
+    vx, vy, vz = x2 - x0, y2 - y0, z2 - z0
+    dot = vx * ax + vy * ay + vz * az
+    vx, vy, vz = vx - dot * ax, vy - dot * ay, vz - dot * az
+    h = math.sqrt(vx * vx + vy * vy + vz * vz)
     if h <= 1e-9 * max(L, 1.0):
         raise GeometryError(
             f"stations 1, 2, 3 are collinear (station 3 is {h:.3g} mm off the line 1-2): "
             "the 321 datum is undefined", field="nominal", reason="degenerate_datum")
-    e2 = v2 / h
-    e3 = np.cross(e1, e2)
-    return np.stack([e1, e2, e3]), B[0].copy()
+    bx, by, bz = vx / h, vy / h, vz / h
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    return np.array([[ax, ay, az], [bx, by, bz], [cx, cy, cz]]), B[0].copy()
 
 
 def out_of_plane_spread(stations: np.ndarray) -> tuple[float, float]:
     """(max distance of a station from the best-fit plane, extent of the layout), mm."""
     B = np.asarray(stations, float)
     c = B - B.mean(axis=0)
-    _u, _s, vt = np.linalg.svd(c, full_matrices=False)
+    if len(B) >= 3:
+        # LAPACK directly (numpy's wrapper costs more than the 3-column SVD itself)
+        _u, _s, vt, info = _dgesdd(c, compute_uv=1, full_matrices=0)
+        if info != 0:
+            _u, _s, vt = np.linalg.svd(c, full_matrices=False)
+    else:
+        _u, _s, vt = np.linalg.svd(c, full_matrices=False)
     dist = np.abs(c @ vt[-1])
-    extent = float(np.max(np.linalg.norm(c, axis=1))) if len(B) else 0.0
+    extent = float(np.sqrt(np.einsum("ni,ni->n", c, c).max())) if len(B) else 0.0
     return float(dist.max()), extent
 
 

@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import Any, Literal
 
 import numpy as np
+from scipy.linalg import lapack
 
 from metrology.adjustment.robust import huber_weights
 from metrology.adjustment.schur import (
     TERMINATION,
+    SchurCovariance,
     SchurLMResult,
     condition_number,
     hat_diagonal,
@@ -40,6 +43,13 @@ from metrology.adjustment.statistics import (
     standardised_residuals,
 )
 from metrology.errors import ConvergenceError, DataError, GeometryError
+from metrology.multilateration._fast import (
+    FastFit,
+    FastProblem,
+    fast_lm,
+    fast_statistics,
+    frozen_newton,
+)
 from metrology.multilateration._serial import jsonable
 from metrology.multilateration.calibration import MultilaterationCalibration
 from metrology.multilateration.dop import pdop
@@ -55,6 +65,8 @@ from metrology.multilateration.model import (
     rigid_fit,
     unpack,
 )
+
+_dposv = lapack.dposv
 
 
 @dataclass(frozen=True)
@@ -245,7 +257,11 @@ def _sigma_table(sigma: Any, shape: tuple[int, int], name: str) -> np.ndarray:
     s = np.asarray(sigma, dtype=float)
     n = shape[1]
     if s.ndim == 0:
-        s = np.full(shape, float(s))
+        v = float(s)
+        if not (math.isfinite(v) and v > 0):
+            raise DataError(f"{name} must be positive and finite", field=name,
+                            reason="bad_sigma")
+        return np.full(shape, v)
     elif s.shape == (n,):
         s = np.broadcast_to(s, shape).copy()
     elif s.shape != shape:
@@ -283,6 +299,7 @@ class _Problem:
     n: int
     absolute: bool
     cols: np.ndarray  # 321 columns
+    all_valid: bool = False  # every slot has a reading
 
     @property
     def K(self) -> int:
@@ -317,8 +334,37 @@ def _home_candidates(stations: np.ndarray) -> np.ndarray:
 
 
 def _start_targets(prob: _Problem, stations: np.ndarray, home: np.ndarray) -> np.ndarray:
+    if stations.ndim == 2 and prob.all_valid:
+        T = _start_targets_complete(prob, stations, home)
+        if T is not None:
+            return T
     rng = _ranges(prob, stations, home)
     return linear_trilateration(stations, rng, home[..., None, :])
+
+
+def _start_targets_complete(prob: _Problem, stations: np.ndarray, home: np.ndarray
+                            ) -> np.ndarray | None:
+    """:func:`linear_trilateration` for one layout when every reading is present: the
+    design [-2 (B_i - c), 1] is then the same for all targets (one 4x4 solve for all).
+    Ranges from the absolute distances where given. None if the 4x4 system is singular."""
+    n = prob.n
+    c = stations.mean(axis=0)
+    Bc = stations - c
+    A = np.empty((n, 4))
+    A[:, :3] = -2.0 * Bc
+    A[:, 3] = 1.0
+    d0 = home - stations
+    rho0 = np.sqrt(np.einsum("ni,ni->n", d0, d0))
+    rng = prob.y[:, n:] if prob.absolute else prob.y + rho0
+    rhs = rng * rng - np.einsum("ni,ni->n", Bc, Bc)
+    N = A.T @ A
+    # the general routine's regularity test (det of the trace-scaled matrix)
+    if not abs(np.linalg.det(N / np.trace(N))) > 1e-14:
+        return None
+    _c, x, info = _dposv(N, A.T @ rhs.T)
+    if info != 0:
+        return None
+    return x[:3].T + c
 
 
 def _estimate_home(prob: _Problem, stations: np.ndarray, w: np.ndarray
@@ -433,18 +479,24 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
     else:
         y, sg = L, sig
     valid = np.isfinite(y)
-    per_target = valid.sum(axis=1)
-    few = np.flatnonzero(per_target < 3)
-    if few.size:
-        raise DataError(
-            f"target(s) {', '.join(str(j + 1) for j in few[:10])} have fewer than 3 readings "
-            "(a target needs >= 3 to be located)", field="lengths", reason="too_few_readings")
-    all_targets = np.ones(m, bool)
-    _check_counts(valid, n, all_targets, y.shape[1])
-    sg = np.where(valid, sg, np.nan)
-    prob = _Problem(y, sg, valid, n, has_abs, free_columns(n, "321"))
-    w0 = np.where(valid, 1.0 / np.where(valid, sg, 1.0) ** 2, 0.0)
-    rng = np.random.default_rng(opts.seed)
+    all_valid = bool(valid.all())
+    if not all_valid:
+        per_target = valid.sum(axis=1)
+        few = np.flatnonzero(per_target < 3)
+        if few.size:
+            raise DataError(
+                f"target(s) {', '.join(str(j + 1) for j in few[:10])} have fewer than 3 "
+                "readings (a target needs >= 3 to be located)", field="lengths",
+                reason="too_few_readings")
+        _check_counts(valid, n, np.ones(m, bool), y.shape[1])
+        sg = np.where(valid, sg, np.nan)
+        w0 = np.where(valid, 1.0 / np.where(valid, sg, 1.0) ** 2, 0.0)
+    else:
+        if m * y.shape[1] < 3 * m + 3 * n - 3:
+            _check_counts(valid, n, np.ones(m, bool), y.shape[1])
+        w0 = 1.0 / (sg * sg)
+    prob = _Problem(y, sg, valid, n, has_abs, _cols321(n), all_valid)
+    rng: np.random.Generator | None = None  # created when first needed (restarts, MC)
 
     # ------------------------------------------------------------------ start layout
     if nominal is not None:
@@ -470,8 +522,11 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         sign = opts.out_of_plane_sign or -1
 
     attempts: list[dict[str, Any]] = []
-    fit: SchurLMResult | None = None
+    fit: SchurLMResult | FastFit | None = None
     best_q = best_T = None
+    fast: FastFit | None = None  # the lean solver's result, with its Schur factors
+    fprob: FastProblem | None = None
+    diag: tuple[np.ndarray, np.ndarray] | None = None  # lowest-cost end point (diagnosis)
     if S0 is not None:
         if H0 is None:
             H0b, T0b = _estimate_home(prob, S0[None], w0)
@@ -479,15 +534,22 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         else:
             H0s = H0
             T0 = _start_targets(prob, S0, H0)
-        _check_start_condition(prob, w0, S0, H0s, T0, opts)
-        fit = _solve(prob, w0, S0, H0s, T0, opts)
-        good, info = _assess(prob, fit, w0, m, "nominal", opts.wrong_minimum_factor)
+        fprob = FastProblem(y, w0, n, has_abs, prob.cols)
+
+        def check_start(N: np.ndarray, regular: np.ndarray) -> None:
+            _raise_if_singular_start(N, regular, opts)
+
+        fit = fast = fast_lm(fprob, pack(S0, H0s), T0, max_iterations=opts.max_iterations,
+                             xtol=opts.tolerance, check_start=check_start)
+        good, info = _assess_fast(prob, fast, w0, m, "nominal", opts.wrong_minimum_factor)
         attempts.append(info)
-        best_q, best_T = _q_of(prob, fit), fit.points
+        best_q, best_T = fast.q, fast.T
         need_restart = not good
     else:
         need_restart = True
     if need_restart:
+        fast = None
+        rng = np.random.default_rng(opts.seed)
         starts = _restart_layouts(prob, S0, H0, opts, rng)
         H0b, T0b = _estimate_home(prob, starts[0], w0)
         if starts[1] is not None:
@@ -498,6 +560,11 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         infos = [_assess(prob, _select(fitb, k), w0, m, starts[2][k], opts.wrong_minimum_factor)
                  for k in range(starts[0].shape[0])]
         attempts.extend(i for _g, i in infos)
+        costs = np.where(np.isfinite(fitb.cost), fitb.cost, np.inf)
+        kb = int(np.argmin(costs))
+        if np.isfinite(costs[kb]) and (best_q is None or fit is None
+                                       or not costs[kb] >= fit.cost):
+            diag = (_q_of(prob, _select(fitb, kb)), fitb.points[kb])
         cand = [k for k, (_g, _i) in enumerate(infos) if fitb.status[k] > 0]
         if cand:
             k = min(cand, key=lambda k: fitb.cost[k])
@@ -505,6 +572,9 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
                 fit = _select(fitb, k)
                 best_q, best_T = _q_of(prob, fit), fit.points
         if fit is None:
+            if diag is not None:
+                _raise_if_degenerate(prob, w0, *diag, opts,
+                                     f"no start value converged ({len(attempts)} attempts)")
             raise ConvergenceError(
                 f"no start value converged ({len(attempts)} attempts); give nominal station "
                 "positions", field="nominal")
@@ -512,6 +582,12 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
             _check_start_condition(prob, w0, *unpack(best_q, n), best_T, opts, at="solution")
     assert fit is not None and best_q is not None and best_T is not None
     if fit.status <= 0:
+        # a solve that fails near a degenerate layout is reported as degenerate geometry
+        # (judged at the lowest-cost end point of all attempts)
+        dq, dT = diag if diag is not None else (best_q, best_T)
+        _raise_if_degenerate(prob, w0, dq, dT, opts,
+                             f"the solve did not converge ({TERMINATION[int(fit.status)]} "
+                             f"after {int(fit.iterations)} iterations)")
         raise ConvergenceError(
             f"self-calibration did not converge: {TERMINATION[int(fit.status)]} after "
             f"{int(fit.iterations)} iterations", field="lengths")
@@ -536,8 +612,16 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
     max_rej = opts.max_rejections
     if max_rej is None:
         max_rej = max(1, int(0.1 * valid.sum()))
-    st = _Stats.compute(prob, q, T, w_use, active)
+    if fast is not None and not reflected:
+        st = _Stats.from_fast(fprob, fast)
+        pdop_fast = st.pdop
+    else:
+        st = _Stats.compute(prob, q, T, w_use, active)
+        pdop_fast = None
+    _check_final_condition(prob, w_use, q, T, st, opts,
+                           fast.Nred if fast is not None and not reflected else None)
     if opts.robust == "huber":
+        pdop_fast = None
         q, T, factor, st, extra = _irls(prob, q, T, w0, active, opts, st)
         w_use = w0 * factor
         iterations += extra
@@ -575,6 +659,7 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         w_use, active = w_try, act_try
         w0 = np.where(w_try > 0, w0, 0.0)
         rejected.append(entry)
+        pdop_fast = None
         fit2 = _solve_active(prob, w_use, q, T, active, opts)
         history.extend((iterations + i, c, s) for i, c, s in fit2.history[1:])
         iterations += int(fit2.iterations)
@@ -601,6 +686,7 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
             w0 = w0.copy()
             w0[j, k] = w_use[j, k]
             rejected.pop(idx)
+            pdop_fast = None
             fit2 = _solve_active(prob, w_use, q, T, active, opts)
             history.extend((iterations + i, c, s_) for i, c, s_ in fit2.history[1:])
             iterations += int(fit2.iterations)
@@ -610,7 +696,8 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
 
     # ------------------------------------------------------------------ datum and output
     return _finalise(prob, q, T, w_use, w0, factor, active, st, opts, R, t, nominal,
-                     rejected, attempts, history, iterations, status, reflected, crit, rng)
+                     rejected, attempts, history, iterations, status, reflected, crit, rng,
+                     pdop_fast)
 
 
 # =========================================================================== pieces
@@ -637,6 +724,24 @@ def _assess(prob: _Problem, fit: SchurLMResult, w: np.ndarray, m: int, label: st
     return ok, {"start": label, "status": int(fit.status), "iterations": int(fit.iterations),
                 "cost": float(fit.cost), "variance_factor": s02, "robust_s0": rs0,
                 "accepted": ok}
+
+
+def _assess_fast(prob: _Problem, fit: FastFit, w: np.ndarray, m: int, label: str,
+                 limit: float) -> tuple[bool, dict[str, Any]]:
+    """:func:`_assess` for a :class:`FastFit` (the median by partition, no NaN pass)."""
+    nobs = int(np.count_nonzero(w))
+    dof = nobs - 3 * m - 3 * prob.n + 3
+    z = np.abs(fit.r * np.sqrt(w)).reshape(-1) if nobs == w.size else \
+        np.abs(fit.r[w > 0]) * np.sqrt(w[w > 0])
+    k = z.size // 2
+    part = np.partition(z, (k - 1, k) if z.size % 2 == 0 else k)
+    med = 0.5 * (part[k - 1] + part[k]) if z.size % 2 == 0 else part[k]
+    mean_r = max(dof, 1) / max(nobs, 1)
+    rs0 = float(med / (0.6745 * math.sqrt(mean_r)))
+    ok = fit.status > 0 and rs0 <= limit
+    return ok, {"start": label, "status": int(fit.status), "iterations": int(fit.iterations),
+                "cost": float(fit.cost), "variance_factor": float(fit.cost) / max(dof, 1),
+                "robust_s0": rs0, "accepted": bool(ok)}
 
 
 def _restart_layouts(prob: _Problem, S0: np.ndarray | None, H0: np.ndarray | None,
@@ -703,7 +808,14 @@ def _check_start_condition(prob: _Problem, w: np.ndarray, S: np.ndarray, H: np.n
     q = pack(S, H)
     r, Jt, Js = model(q[prob.cols], T)
     Nred, *_ = reduce_normal(normal_blocks(r, w, Jt, Js))
-    if not np.all(np.isfinite(Nred)):
+    _raise_if_singular_start(Nred, np.array([np.all(np.isfinite(Nred))]), opts, at)
+
+
+def _raise_if_singular_start(Nred: np.ndarray, regular: np.ndarray, opts: SelfCalOptions,
+                             at: str = "start values") -> None:
+    """GeometryError if a target block is singular or the reduced normal matrix is
+    ill-conditioned (Jacobi-scaled condition number >= ``opts.max_condition``)."""
+    if not (regular.all() and np.all(np.isfinite(Nred))):
         raise GeometryError(f"a target's 3x3 normal block is singular at the {at} "
                             "(its stations are coplanar or it sits on a station)",
                             field="lengths", reason="singular_target")
@@ -713,6 +825,65 @@ def _check_start_condition(prob: _Problem, w: np.ndarray, S: np.ndarray, H: np.n
             f"the normal matrix is singular at the {at} (condition number {cond:.3g} > "
             f"{opts.max_condition:.3g}): the stations are (nearly) coplanar or the targets do "
             "not span the volume", field="nominal", reason="ill_conditioned")
+
+
+def _check_final_condition(prob: _Problem, w: np.ndarray, q: np.ndarray, T: np.ndarray,
+                           st: _Stats, opts: SelfCalOptions, Nred: np.ndarray | None) -> None:
+    """A converged solve that ends ill-conditioned is degenerate geometry, too.
+
+    Cheap screen first: with g = max_i N_ii Q_ii (Jacobi-scaled inverse diagonal),
+    g <= cond <= p^2 g, so the eigenvalues are computed only when p^2 g reaches the limit.
+    """
+    Q = st.cov_a.Qss
+    p = Q.shape[0]
+    if Nred is None:
+        try:
+            Nred = np.linalg.inv(Q)
+        except np.linalg.LinAlgError:
+            Nred = np.full_like(Q, np.inf)
+    g = float(np.max(np.diagonal(Nred) * np.diagonal(Q)))
+    if not p * p * g < opts.max_condition:
+        _raise_if_degenerate(prob, w, q, T, opts, "the solve converged to an ill-conditioned "
+                             "solution", Nred=Nred if np.all(np.isfinite(Nred)) else None,
+                             failed=False)
+
+
+def _raise_if_degenerate(prob: _Problem, w: np.ndarray, q: np.ndarray, T: np.ndarray,
+                         opts: SelfCalOptions, context: str,
+                         Nred: np.ndarray | None = None, failed: bool = True) -> None:
+    """GeometryError if the estimate (q, T) shows a degenerate network.
+
+    Figures: the out-of-plane spread of the *estimated* stations (max distance from their
+    best-fit plane) against their extent, and the Jacobi-scaled condition number of the
+    reduced normal matrix there.  'coplanar_stations' when the spread is below 1 % of the
+    extent and the solve ``failed`` or the condition number is at least
+    ``opts.max_condition`` (or the matrix is singular); 'ill_conditioned' when only the
+    condition number is; otherwise nothing is raised (the caller reports its own failure).
+    """
+    S = unpack(q, prob.n)[0]
+    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(T))):
+        return
+    spread, extent = out_of_plane_spread(S)
+    if Nred is None:
+        model = Model(prob.y, prob.n, prob.absolute, np.zeros(3 * prob.n + 3), prob.cols)
+        r, Jt, Js = model(q[prob.cols], T)
+        Nred = reduce_normal(normal_blocks(r, w, Jt, Js))[0]
+    cond = condition_number(Nred) if np.all(np.isfinite(Nred)) else float("inf")
+    ill = not cond < opts.max_condition
+    flat = spread <= 0.01 * extent
+    figures = (f"out-of-plane spread {spread:.2g} mm over {extent:.4g} mm; condition number "
+               f"of the reduced normal matrix {cond:.2g}")
+    if flat and (ill or failed):
+        raise GeometryError(
+            f"degenerate geometry: the estimated stations are nearly coplanar ({figures}); "
+            f"{context}. A self-calibration needs stations well out of one plane "
+            "(Takatsuji's restriction)", field="nominal", reason="coplanar_stations")
+    if ill:
+        raise GeometryError(
+            f"degenerate geometry: the normal matrix is ill-conditioned at the estimate "
+            f"({figures}; limit {opts.max_condition:.2g}); {context}. The stations are "
+            "nearly coplanar or the targets do not span the volume", field="nominal",
+            reason="ill_conditioned")
 
 
 def _pick_in_target(prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray,
@@ -795,14 +966,33 @@ class _Stats:
     """Residual statistics at a solution (321 parameterisation, active targets only)."""
 
     r: np.ndarray  # (m, K) residuals (0 where unused)
-    Jt: np.ndarray
-    Js: np.ndarray
+    Jt: np.ndarray | None
+    Js: np.ndarray | None
     cov_a: Any  # SchurCovariance over active targets
     h: np.ndarray  # (m, K)
     redundancy: np.ndarray  # (m, K) NaN where unused
     w_test: np.ndarray  # (m, K)
     vtpv: float
     dof: int
+    pdop: np.ndarray | None = None  # (m,) target PDOP when computed on the way
+
+    @classmethod
+    def from_fast(cls, fprob: FastProblem, fit: FastFit) -> _Stats:
+        """Statistics of a :class:`FastFit` (all targets active) from its kept factors."""
+        fs = fast_statistics(fprob, fit)
+        cov = SchurCovariance(fs.Qss, fs.Qtt, fit.E, fit.Cinv)
+        red = 1.0 - fs.h
+        np.clip(red, 0.0, 1.0, out=red)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wt = fs.rw / np.sqrt(red)
+        if red.min() <= 1e-10:
+            wt[red <= 1e-10] = np.nan
+        if not fprob.all_valid:
+            unused = ~fprob.valid
+            red[unused] = np.nan
+            wt[unused] = np.nan
+        dof = int(np.count_nonzero(fprob.valid)) - 3 * fprob.m - fprob.p
+        return cls(fit.r, None, None, cov, fs.h, red, wt, float(fit.cost), dof, fs.pdop)
 
     @classmethod
     def compute(cls, prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray,
@@ -861,14 +1051,15 @@ def _finalise(prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray, w0: n
               R: np.ndarray, t: np.ndarray, nominal: np.ndarray | None,
               rejected: list[dict[str, Any]], attempts: list[dict[str, Any]],
               history: list[tuple[int, float, float]], iterations: int, status: int,
-              reflected: bool, crit: float, rng: np.random.Generator) -> SelfCalResult:
+              reflected: bool, crit: float, rng: np.random.Generator | None,
+              pdop_values: np.ndarray | None = None) -> SelfCalResult:
     n = prob.n
     m = T.shape[0]
     gt = global_test(st.vtpv, st.dof, opts.global_alpha)
     s02 = gt.variance_factor if st.dof > 0 else float("nan")
     scale = s02 if np.isfinite(s02) else 1.0
     cols = prob.cols
-    Ta = T[active]
+    all_active = bool(active.all())
     if opts.datum == "321":
         qo, To = q, T
         Qss = st.cov_a.Qss
@@ -906,21 +1097,32 @@ def _finalise(prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray, w0: n
                  "reflected": reflected}
     datum = jsonable(datum)
     S_out, H_out = unpack(qo, n)
-    dead = np.linalg.norm(H_out[None, :] - S_out, axis=1)
-    Qtt = np.full((m, 3, 3), np.nan)
-    Qtt[active] = Qtt_a
-    names = tuple(parameter_names(n, opts.datum))
+    dv = H_out - S_out
+    dead = np.sqrt(np.einsum("ni,ni->n", dv, dv))
+    if all_active:
+        Qtt = Qtt_a
+    else:
+        Qtt = np.full((m, 3, 3), np.nan)
+        Qtt[active] = Qtt_a
+    names = _names(n, opts.datum)
     params = qo[pcols]
     cov = scale * Qss
-    resid = np.where(w > 0, st.r, np.nan)
+    used = w > 0
+    resid = st.r if used.all() else np.where(used, st.r, np.nan)
     redund = st.redundancy
     wt = st.w_test
-    snoop = np.where(np.isfinite(wt), np.abs(wt) > crit, False)
-    pd = np.full(m, np.nan)
-    pd[active] = pdop(Ta, unpack(q, n)[0])
+    with np.errstate(invalid="ignore"):
+        snoop = np.abs(wt) > crit  # False where NaN
+    if pdop_values is not None and all_active:
+        pd = pdop_values
+    else:
+        pd = np.full(m, np.nan)
+        pd[active] = pdop(T[active], unpack(q, n)[0])
     mc = None
     if opts.monte_carlo_trials > 0:
-        mc = _monte_carlo(prob, q, T, w, active, opts, rng, Qss, nominal, pcols)
+        if rng is None:
+            rng = np.random.default_rng(opts.seed)
+        mc = _monte_carlo(prob, q, T, w, active, opts, rng, Qss, nominal, pcols, st.cov_a)
     msg_parts = [f"converged in {iterations} iterations" if status > 0 else
                  f"not converged after {iterations} iterations"]
     if reflected:
@@ -941,16 +1143,32 @@ def _finalise(prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray, w0: n
         alpha=opts.alpha, critical_value=crit, rejected=tuple(rejected),
         iterations=iterations, status=status, termination=TERMINATION[status],
         message="; ".join(msg_parts), history=tuple(history), attempts=tuple(attempts),
-        datum=datum, n_observations=int((w > 0).sum()), target_pdop=pd,
+        datum=datum, n_observations=int(np.count_nonzero(used)), target_pdop=pd,
         weights_factor=factor if opts.robust == "huber" else None, monte_carlo=mc,
         options=opts)
 
 
+@lru_cache(maxsize=64)
+def _names(n: int, datum: str) -> tuple[str, ...]:
+    return tuple(parameter_names(n, datum))
+
+
+@lru_cache(maxsize=64)
+def _cols321(n: int) -> np.ndarray:
+    c = free_columns(n, "321")
+    c.flags.writeable = False
+    return c
+
+
 def _monte_carlo(prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray,
                  active: np.ndarray, opts: SelfCalOptions, rng: np.random.Generator,
-                 Qss: np.ndarray, nominal: np.ndarray | None, pcols: np.ndarray
-                 ) -> dict[str, Any]:
-    """GUM S1 Monte Carlo: N noisy copies of the data re-solved in one batch."""
+                 Qss: np.ndarray, nominal: np.ndarray | None, pcols: np.ndarray,
+                 cov321: SchurCovariance) -> dict[str, Any]:
+    """GUM S1 Monte Carlo: N noisy copies of the data re-solved in one batch.
+
+    ``cov321`` holds the Schur factors of the solution in the 321 parameterisation (over
+    the active targets, at the final weights); the trials share them (:func:`frozen_newton`).
+    """
     N = int(opts.monte_carlo_trials)
     n = prob.n
     ya = prob.y[active]
@@ -958,14 +1176,24 @@ def _monte_carlo(prob: _Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray,
     used = wa > 0
     sd = np.where(used, 1.0 / np.sqrt(np.where(used, wa, 1.0)), 0.0)
     ysim = ya + sd * rng.standard_normal((N, *ya.shape))
-    model = Model(np.where(used, ysim, np.nan), n, prob.absolute, np.zeros(3 * n + 3),
-                  prob.cols)
-    th0 = np.broadcast_to(q[prob.cols], (N, len(prob.cols)))
-    P0 = np.broadcast_to(T[active], (N, *T[active].shape))
-    fit = schur_lm(model, th0, P0, wa, max_iterations=opts.max_iterations, xtol=opts.tolerance)
-    ok = fit.status > 0
+    ysim = np.where(used, ysim, np.nan)
+    Ta = T[active]
+    # every trial starts at the solution (GUM S1 practice for small perturbations) and is
+    # iterated with the normal matrix frozen there and its own exact gradient
+    theta, _P, status, _its = frozen_newton(ysim, wa, n, prob.absolute, prob.cols, q, Ta,
+                                            cov321.Qss, cov321.E, cov321.Cinv,
+                                            xtol=opts.tolerance)
+    late = np.flatnonzero(status <= 0)
+    if late.size:  # stragglers (large perturbations): the full Schur-LM on those trials
+        model = Model(ysim[late], n, prob.absolute, np.zeros(3 * n + 3), prob.cols)
+        fit = schur_lm(model, np.broadcast_to(q[prob.cols], (late.size, len(prob.cols))),
+                       np.broadcast_to(Ta, (late.size, *Ta.shape)), wa,
+                       max_iterations=opts.max_iterations, xtol=opts.tolerance)
+        theta[late] = fit.theta
+        status[late] = fit.status
+    ok = status > 0
     qs = np.zeros((N, 3 * n + 3))
-    qs[:, prob.cols] = fit.theta
+    qs[:, prob.cols] = theta
     if opts.datum == "free":
         S, H = unpack(qs, n)
         S_ref = unpack(q, n)[0]

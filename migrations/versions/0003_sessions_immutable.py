@@ -1,5 +1,7 @@
 """Uploaded sessions are immutable: their bytes, hash and identity cannot change or vanish.
 
+Also widens sessions.content_type to 255 characters (multipart types carry a boundary).
+
 Revision ID: 0003
 Revises: 0002
 Create Date: 2026-12-14 02:00:00
@@ -7,6 +9,7 @@ Create Date: 2026-12-14 02:00:00
 
 from collections.abc import Sequence
 
+import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0003"
@@ -33,6 +36,9 @@ CREATE TRIGGER sessions_immutable BEFORE UPDATE OR DELETE ON sessions
 
 
 def upgrade() -> None:
+    with op.batch_alter_table("sessions") as batch:
+        batch.alter_column("content_type", type_=sa.String(255),
+                           existing_type=sa.String(100), existing_nullable=False)
     if op.get_bind().dialect.name == "postgresql":
         op.execute(_PG)
         return
@@ -46,6 +52,9 @@ def downgrade() -> None:
     if op.get_bind().dialect.name == "postgresql":
         op.execute("DROP TRIGGER IF EXISTS sessions_immutable ON sessions")
         op.execute("DROP FUNCTION IF EXISTS sessions_refuse_change()")
-        return
-    op.execute("DROP TRIGGER IF EXISTS sessions_no_update")
-    op.execute("DROP TRIGGER IF EXISTS sessions_no_delete")
+    else:
+        op.execute("DROP TRIGGER IF EXISTS sessions_no_update")
+        op.execute("DROP TRIGGER IF EXISTS sessions_no_delete")
+    with op.batch_alter_table("sessions") as batch:
+        batch.alter_column("content_type", type_=sa.String(100),
+                           existing_type=sa.String(255), existing_nullable=False)

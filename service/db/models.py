@@ -91,7 +91,7 @@ class MeasurementSession(Base):
     network_id: Mapped[str] = mapped_column(ForeignKey("networks.id"), index=True)
     kind: Mapped[str] = mapped_column(String(64))
     raw: Mapped[bytes] = deferred(mapped_column(LargeBinary))
-    content_type: Mapped[str] = mapped_column(String(100))
+    content_type: Mapped[str] = mapped_column(String(255))
     sha256: Mapped[str] = mapped_column(String(64), index=True)
     size_bytes: Mapped[int] = mapped_column(Integer)
     idempotency_key: Mapped[str | None] = mapped_column(String(200))

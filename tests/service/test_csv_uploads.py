@@ -320,7 +320,9 @@ def _envelope_cases(network: str) -> list[tuple[bytes, str, str, str]]:
         (_multipart([("session", None, meta)]), "multipart/form-data", "Content-Type",
          "missing_boundary"),
         (_multipart([("session", None, meta)], boundary="b" * 80),
-         "multipart/form-data; boundary=" + "b" * 80, "Content-Type", "too_long"),
+         "multipart/form-data; boundary=" + "b" * 80, "Content-Type", "missing_boundary"),
+        (_multipart([("session", None, meta)]), CTYPE + "; note=" + "x" * 250, "Content-Type",
+         "too_long"),
         (_multipart([("session", None, meta)]), CTYPE, "data.lengths", "missing"),
     ]
 

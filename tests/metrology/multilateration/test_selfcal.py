@@ -4,6 +4,7 @@ degenerate sessions, serialisation."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -250,6 +251,29 @@ def test_coplanar_layout_raises():
         self_calibrate(L, SIGMA, nominal=S, home=H)
     assert exc.value.reason == "coplanar_stations"
     assert "out-of-plane spread" in exc.value.message
+
+
+def test_coplanar_truth_from_perturbed_starts_is_degenerate_geometry():
+    """True stations coplanar (z4 = 0), start values not (nominal +- 200 mm): the solve
+    cannot converge, and the session is reported as degenerate geometry with the figures,
+    not as a convergence failure."""
+    S, H = paper_layout(z4=0.0)
+    for seed in (3, 4):
+        rng, S, H, _T, L, _ = _session(seed, S, H)
+        nom, h0 = perturb(S, 200, rng), perturb(H, 200, rng)
+        with pytest.raises(GeometryError) as exc:
+            self_calibrate(L, SIGMA, nominal=nom, home=h0, options=SelfCalOptions(seed=0))
+        err = exc.value
+        assert err.reason == "coplanar_stations", err.message
+        assert "estimated stations are nearly coplanar" in err.message
+        m = re.search(r"out-of-plane spread ([0-9.e+-]+) mm over ([0-9.e+-]+) mm; "
+                      r"condition number of the reduced normal matrix ([0-9.e+-]+|inf)",
+                      err.message)
+        assert m, err.message
+        spread, extent = float(m.group(1)), float(m.group(2))
+        assert spread < 0.01 * extent and 1000 < extent < 5000
+        assert float(m.group(3)) > 1e10
+        assert "did not converge" in err.message
 
 
 def test_under_determined_session_raises():

@@ -32,6 +32,7 @@ def main(network_id: str, seed: int = 0, m: int = 20, sigma: float = 0.001) -> d
             "stations": [{"id": f"B{i + 1}", "nominal": [round(v, 3) for v in start[i]]}
                          for i in range(4)],
             "lengths": lengths.round(6).tolist(),
+            "home": [round(v, 1) for v in pts[0] + rng.uniform(-50, 50, 3)],
             "sigma": sigma,
             "options": {"datum": "321", "monte_carlo_trials": 200},
         },

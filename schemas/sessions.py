@@ -80,6 +80,8 @@ class MultilaterationSelfCalData(Strict):
         None, description="Optional ADM absolute distances |P_j - B_i|, same shape as lengths."
     )
     sigma: PositiveFinite = Field(description="Length noise sigma (k=1), length units.")
+    home: Vec3 | None = Field(None, description="Approximate home point P_0 (start value, "
+                              "frame of the nominal stations), length units.")
     options: SelfCalOptionsIn = SelfCalOptionsIn()
 
     @model_validator(mode="after")

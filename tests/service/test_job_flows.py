@@ -186,3 +186,17 @@ def test_stored_sessions_cannot_be_changed_or_deleted(client, network):
                 "DELETE FROM sessions WHERE id = :i"):
         with pytest.raises(DBAPIError, match="verbatim"), unit_of_work() as db:
             db.execute(text(sql), {"b": b"{}", "i": sid})
+
+
+def test_a_home_start_value_gives_the_same_calibration(client, network):
+    rng = np.random.default_rng(31)
+    st, home, tg = selfcal_truth(rng, m=20)
+    lengths = relative_lengths(st, home, tg, 0.001, rng)
+    start = st + rng.uniform(-200, 200, st.shape)
+    results = []
+    for h in (None, home + rng.uniform(-100, 100, 3)):
+        job = _run(client, selfcal_upload(network, lengths, 0.001, nominal=start, home=h))
+        assert job["status"] == "succeeded", job
+        results.append(client.get(f"/v1/jobs/{job['id']}/result").json()["result"])
+    a, b = (np.array(r["parameters"]) for r in results)
+    assert np.max(np.abs(a - b)) < 1e-6

@@ -29,7 +29,7 @@ def relative_lengths(stations, home, targets, sigma, rng) -> np.ndarray:
 
 
 def selfcal_upload(network_id: str, lengths: np.ndarray, sigma: float, *, nominal=None,
-                   **options) -> dict:
+                   home=None, **options) -> dict:
     n = lengths.shape[1]
     stations = [{"id": f"B{i + 1}"} for i in range(n)]
     if nominal is not None:
@@ -40,5 +40,6 @@ def selfcal_upload(network_id: str, lengths: np.ndarray, sigma: float, *, nomina
         "network_id": network_id, "kind": "multilateration.selfcal",
         "measured_at": "2026-12-01T08:00:00Z", "operator": "test",
         "instruments": [{"id": s["id"], "serial": f"SN-{k}"} for k, s in enumerate(stations)],
-        "data": {"stations": stations, "lengths": rows, "sigma": sigma, "options": options},
+        "data": {"stations": stations, "lengths": rows, "sigma": sigma, "options": options,
+                 **({"home": [float(v) for v in home]} if home is not None else {})},
     }

@@ -12,7 +12,8 @@ from service.usecases.runners.common import readings, reference_checks, wire_fie
 
 UNITS = {"length": "mm", "angle": "rad"}
 _SELFCAL_FIELDS = {"lengths": "data.lengths", "absolute": "data.absolute", "sigma": "data.sigma",
-                   "nominal": "data.stations[].nominal", "stations": "data.stations"}
+                   "nominal": "data.stations[].nominal", "stations": "data.stations",
+                   "home": "data.home"}
 _MEASURE_FIELDS = {"lengths": "data.lengths", "sigma": "data.sigma"}
 _PLAN_FIELDS = {"stations": "data.stations[].nominal", "targets": "data.targets",
                 "sigma": "data.sigma", "volume": "data.volume"}
@@ -33,7 +34,9 @@ def run_selfcal(ctx: JobContext) -> Outcome:
     options = ml.SelfCalOptions(datum=o.datum, robust=o.robust, reject_outliers=o.reject_outliers,
                              alpha=o.alpha, monte_carlo_trials=o.monte_carlo_trials,
                              max_iterations=o.max_iterations, seed=o.seed)
-    res = ml.self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, options=options)
+    home = np.array(d.home, float) * k if d.home is not None else None
+    res = ml.self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, home=home,
+                            options=options)
     result = {**res.to_dict(), "station_ids": ids, "units": UNITS}
     if not res.converged:
         raise ConvergenceError(f"self-calibration did not converge: {res.message}",

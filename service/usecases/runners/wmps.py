@@ -128,7 +128,8 @@ def run_measure(ctx: JobContext) -> Outcome:
     ids = [r.id for r in d.receivers]
     result = {**res.to_dict(), "transmitter_ids": cal_ids, "receiver_ids": ids, "units": UNITS,
               "weighting": d.weighting,
-              "references": references.to_dict() if references is not None else None,
+              "references": ({**references.to_dict(), "ids": [r.id for r in d.references]}
+                             if references is not None else None),
               "calibration_version": {"id": c["id"], "number": c["number"]}}
     if d.reference_points:
         result["reference_checks"] = reference_checks(res.positions, res.covariance,

@@ -51,7 +51,7 @@ class Outcome:
     artifacts: list[tuple[str, str, bytes]] = field(default_factory=list)
 
 
-def _runners():
+def runners() -> dict:
     from service.usecases.runners import multilateration, wmps
 
     return {**multilateration.RUNNERS, **wmps.RUNNERS}
@@ -89,7 +89,7 @@ def load_context(job_id: str) -> JobContext:
 def compute_job(job_id: str) -> Outcome:
     """Pure computation of a job (no writes). Raises MetrologyError on unsolvable data."""
     ctx = load_context(job_id)
-    outcome = _runners()[ctx.kind](ctx)
+    outcome = runners()[ctx.kind](ctx)
     try:
         from service.reports import render_job_report
     except ImportError:  # reports package not installed in this build
@@ -121,8 +121,7 @@ def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
         db.add(Artifact(job_id=job.id, name=name, media_type=media_type, content=content,
                         sha256=hashlib.sha256(content).hexdigest()))
     job.status, job.finished_at, job.error = "succeeded", now, None
-    started = job.started_at if job.started_at.tzinfo else job.started_at.replace(tzinfo=now.tzinfo)
-    job.duration_s = (now - started).total_seconds()
+    job.duration_s = (now - job.started_at).total_seconds()
     append_event(db, actor=f"worker:{claim.worker}", action="job.succeeded", subject_type="job",
                  subject_id=job.id, network_id=job.network_id,
                  details={"attempt": claim.attempt, "summary": _small(outcome.summary)})

@@ -18,7 +18,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from datetime import UTC, timedelta
+from datetime import timedelta
 
 from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
@@ -28,6 +28,7 @@ from service.audit import append_event
 from service.db.engine import unit_of_work
 from service.db.models import Job, JobResult, utcnow
 from service.settings import get_settings
+from service.usecases.compute import compute_job, store_outcome
 from service.usecases.errors import NotFound
 
 log = logging.getLogger(__name__)
@@ -93,13 +94,9 @@ def _finish_failed(db: Session, job: Job, error: dict, worker: str) -> None:
     now = utcnow()
     job.status, job.error, job.finished_at = "failed", error, now
     if job.started_at:
-        job.duration_s = (now - _aware(job.started_at)).total_seconds()
+        job.duration_s = (now - job.started_at).total_seconds()
     append_event(db, actor=f"worker:{worker}", action="job.failed", subject_type="job",
                  subject_id=job.id, network_id=job.network_id, details=error)
-
-
-def _aware(t):
-    return t if t.tzinfo else t.replace(tzinfo=UTC)
 
 
 class Heartbeat:
@@ -137,8 +134,6 @@ def execute_job(job_id: str, worker: str,
     Idempotent: calling it for a finished or foreign job does nothing ("skipped").
     ``timeout_errors`` are the exceptions a runner's time limit raises inside the job.
     """
-    from service.usecases.compute import compute_job, store_outcome
-
     claim = claim_job(job_id, worker)
     if claim is None:
         return "skipped"

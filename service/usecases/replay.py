@@ -18,7 +18,7 @@ from sqlalchemy.orm import undefer
 from service.db.engine import unit_of_work
 from service.db.models import CalibrationVersion, MeasurementSession
 from service.registry.versions import load_covariance
-from service.usecases.compute import _runners, load_context
+from service.usecases.compute import load_context, runners
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
                             max_parameter_difference=None, max_covariance_difference=None,
                             message="an input session no longer matches its SHA-256")
     ctx = load_context(job_id)
-    outcome = _runners()[ctx.kind](ctx)
+    outcome = runners()[ctx.kind](ctx)
     new = outcome.calibration
     fresh = dict(zip(new.parameter_names, _parameter_vector(new.parameters), strict=False))
     dp = max(abs(fresh[k] - stored[k]) for k in stored) if stored else 0.0

@@ -101,13 +101,19 @@ def compute_job(job_id: str) -> Outcome:
 
 
 def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
-    """Write result, artifacts, calibration version and audit events; mark the job done.
+    """Write the result, its artifacts and the calibration version (with their audit events).
 
-    Returns the id of the calibration version created, if any.
+    The job stays ``running``: :func:`mark_succeeded` finishes it once the version's report
+    is stored too. Idempotent per job: if an earlier attempt of this job stored its outcome
+    and then died, nothing is written again and that attempt's version is returned.
+    Returns the id of the job's calibration version, if it has one.
     """
     job = db.get(Job, claim.job_id)
+    existing = db.execute(select(CalibrationVersion.id).where(
+        CalibrationVersion.job_id == job.id)).scalar_one_or_none()
+    if db.execute(select(JobResult.id).where(JobResult.job_id == job.id)).first():
+        return existing
     sess = db.get(MeasurementSession, job.session_id)
-    now = utcnow()
     version = None
     if outcome.calibration is not None:
         version = create_version(db, network_id=job.network_id, job_id=job.id,
@@ -120,12 +126,20 @@ def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
     for name, media_type, content in outcome.artifacts:
         db.add(Artifact(job_id=job.id, name=name, media_type=media_type, content=content,
                         sha256=hashlib.sha256(content).hexdigest()))
+    return version.id if version is not None else None
+
+
+def mark_succeeded(db: Session, claim) -> None:
+    """Finish a job whose outcome is stored: status, timings and the job.succeeded event."""
+    job = db.get(Job, claim.job_id)
+    summary = db.execute(select(JobResult.summary).where(JobResult.job_id == job.id)
+                         ).scalar_one()
+    now = utcnow()
     job.status, job.finished_at, job.error = "succeeded", now, None
     job.duration_s = (now - job.started_at).total_seconds()
     append_event(db, actor=f"worker:{claim.worker}", action="job.succeeded", subject_type="job",
                  subject_id=job.id, network_id=job.network_id,
-                 details={"attempt": claim.attempt, "summary": _small(outcome.summary)})
-    return version.id if version is not None else None
+                 details={"attempt": claim.attempt, "summary": _small(summary)})
 
 
 def _small(summary: dict) -> dict:

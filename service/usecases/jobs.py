@@ -28,7 +28,7 @@ from service.audit import append_event
 from service.db.engine import unit_of_work
 from service.db.models import Job, JobResult, utcnow
 from service.settings import get_settings
-from service.usecases.compute import compute_job, store_outcome
+from service.usecases.compute import compute_job, mark_succeeded, store_outcome
 from service.usecases.errors import NotFound
 
 log = logging.getLogger(__name__)
@@ -144,15 +144,22 @@ def execute_job(job_id: str, worker: str,
             outcome = compute_job(job_id)
             if settings.failpoint_sleep_before_store_s:
                 time.sleep(settings.failpoint_sleep_before_store_s)
-        if time.monotonic() - t0 > settings.job_time_limit_s:
-            # backstop: a time-limit signal swallowed by library code still fails the job
-            raise JobTimeout("time limit exceeded")
-        with unit_of_work() as db:
-            if not _still_owned(db, claim):
-                return "lost"
-            version_id = store_outcome(db, claim, outcome)
-        if version_id:
-            _store_version_report(version_id)
+            if time.monotonic() - t0 > settings.job_time_limit_s:
+                # backstop: a time-limit signal swallowed by library code still fails the job
+                raise JobTimeout("time limit exceeded")
+            # 1. result + version (job still running), 2. the version's report rendered
+            # outside any transaction, 3. succeeded: a client that sees the job succeeded
+            # finds every document; a crash between the steps re-runs idempotently.
+            with unit_of_work() as db:
+                if not _still_owned(db, claim):
+                    return "lost"
+                version_id = store_outcome(db, claim, outcome)
+            if version_id:
+                _store_version_report(version_id)
+            with unit_of_work() as db:
+                if not _still_owned(db, claim):
+                    return "lost"
+                mark_succeeded(db, claim)
         return "succeeded"
     except MetrologyError as exc:
         err = {"reason": exc.reason, "message": exc.message, "field": exc.field}
@@ -193,8 +200,8 @@ def backfill_version_reports(limit: int = 5) -> int:
 def _store_version_report(version_id: str) -> None:
     """Render the new version's report in the worker, after the version committed.
 
-    Outside the job's transaction so the network row lock is not held while rendering; if
-    the worker dies here the version stands and its report is rendered on first request.
+    Outside any transaction so no lock is held while rendering. Idempotent; if it fails the
+    job still succeeds and :func:`backfill_version_reports` renders it later.
     """
     from service.registry.export import store_version_documents
 

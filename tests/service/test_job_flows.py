@@ -200,3 +200,35 @@ def test_a_home_start_value_gives_the_same_calibration(client, network):
         results.append(client.get(f"/v1/jobs/{job['id']}/result").json()["result"])
     a, b = (np.array(r["parameters"]) for r in results)
     assert np.max(np.abs(a - b)) < 1e-6
+
+
+def test_a_crash_after_storing_reruns_without_a_second_version(client, network, monkeypatch):
+    from sqlalchemy import func, select
+
+    from service.db.engine import unit_of_work
+    from service.db.models import AuditEvent, CalibrationVersion, JobResult
+    from service.usecases import jobs
+
+    real = jobs.mark_succeeded
+
+    def dies_once(db, claim):
+        monkeypatch.setattr(jobs, "mark_succeeded", real)
+        raise RuntimeError("worker lost between storing and finishing")
+
+    monkeypatch.setattr(jobs, "mark_succeeded", dies_once)
+    rng = np.random.default_rng(12)
+    st, home, tg = selfcal_truth(rng, m=15)
+    r = client.post("/v1/sessions", json=selfcal_upload(
+        network, relative_lengths(st, home, tg, 0.001, rng), 0.001, nominal=st))
+    job_id = r.json()["job"]["id"]
+    assert execute_job(job_id, "w1") == "requeued"
+    assert execute_job(job_id, "w2") == "succeeded"
+    job = client.get(f"/v1/jobs/{job_id}").json()
+    assert job["status"] == "succeeded" and job["attempts"] == 2
+    with unit_of_work() as db:
+        count = {m.__name__: db.scalar(select(func.count()).select_from(m))
+                 for m in (CalibrationVersion, JobResult)}
+        actions = list(db.execute(select(AuditEvent.action)).scalars())
+    assert count == {"CalibrationVersion": 1, "JobResult": 1}
+    assert actions.count("version.created") == 1 and actions.count("job.succeeded") == 1
+    assert client.get(f"/v1/networks/{network}/versions/1/report.pdf").status_code == 200

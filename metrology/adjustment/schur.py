@@ -50,12 +50,9 @@ TERMINATION = {
 
 
 # --------------------------------------------------------------------------- small linear algebra
-def inv_sym3(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of symmetric 3x3 matrices by cofactors, batched over leading axes.
-
-    Returns ``(inverse, determinant)``; singular blocks (det <= 0 relative to the
-    scale) give an inverse of NaN so that the caller can detect them.
-    """
+def _sym3_cofactors(M: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The six distinct cofactors (00, 01, 02, 11, 12, 22) and the determinant of
+    symmetric 3x3 matrices, batched over leading axes (only the upper triangle is read)."""
     a, b, c = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
     d, e, f = M[..., 1, 1], M[..., 1, 2], M[..., 2, 2]
     A = d * f - e * e
@@ -65,18 +62,49 @@ def inv_sym3(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     E = b * c - a * e
     F = a * d - b * b
     det = a * A + b * B + c * C
-    scale = (a * d * f) + 1e-300
-    bad = ~(det > 1e-14 * np.abs(scale))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_det = np.where(bad, np.nan, 1.0 / np.where(bad, 1.0, det))
-    out = np.empty(M.shape, dtype=float)
+    return (A, B, C, D, E, F), det
+
+
+def _sym3_from_cofactors(cof: tuple[np.ndarray, ...], inv_det: np.ndarray,
+                         shape: tuple[int, ...]) -> np.ndarray:
+    """Symmetric (..., 3, 3) matrices ``cofactors * inv_det``."""
+    A, B, C, D, E, F = cof
+    out = np.empty(shape, dtype=float)
     out[..., 0, 0] = A * inv_det
     out[..., 0, 1] = out[..., 1, 0] = B * inv_det
     out[..., 0, 2] = out[..., 2, 0] = C * inv_det
     out[..., 1, 1] = D * inv_det
     out[..., 1, 2] = out[..., 2, 1] = E * inv_det
     out[..., 2, 2] = F * inv_det
-    return out, det
+    return out
+
+
+def inv_sym3(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of symmetric 3x3 matrices by cofactors, batched over leading axes.
+
+    Returns ``(inverse, determinant)``; singular blocks (det <= 0 relative to the
+    scale) give an inverse of NaN so that the caller can detect them.
+    """
+    cof, det = _sym3_cofactors(M)
+    a, d, f = M[..., 0, 0], M[..., 1, 1], M[..., 2, 2]
+    scale = (a * d * f) + 1e-300
+    bad = ~(det > 1e-14 * np.abs(scale))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = np.where(bad, np.nan, 1.0 / np.where(bad, 1.0, det))
+    return _sym3_from_cofactors(cof, inv_det, M.shape), det
+
+
+def inv_sym3_unguarded(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`inv_sym3` without the singularity guard: the cofactors times ``1 / det``.
+
+    Identical to :func:`inv_sym3` for regular matrices; singular ones give inf/NaN entries
+    (and a tiny det a huge but finite inverse), so callers check ``det`` or a condition
+    number themselves.  Returns ``(inverse, determinant)``.
+    """
+    cof, det = _sym3_cofactors(M)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / det
+    return _sym3_from_cofactors(cof, inv_det, M.shape), det
 
 
 def inv_blocks(C: np.ndarray) -> np.ndarray:

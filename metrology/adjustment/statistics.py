@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from scipy import special
@@ -29,6 +30,12 @@ class GlobalTest:
     upper: float  # chi^2 quantile 1 - alpha/2
     alpha: float
     passed: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """The test's figures by field name (plain Python values; NaN is kept)."""
+        return {"variance_factor": self.variance_factor, "dof": self.dof,
+                "statistic": self.statistic, "lower": self.lower, "upper": self.upper,
+                "alpha": self.alpha, "passed": self.passed}
 
 
 def global_test(vtpv: float, dof: int, alpha: float = 0.05) -> GlobalTest:

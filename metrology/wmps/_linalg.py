@@ -7,31 +7,16 @@ from typing import Any
 
 import numpy as np
 
+from metrology.adjustment.schur import inv_sym3_unguarded
+
 
 def inv3_sym(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse and determinant of a stack (k, 3, 3) of symmetric matrices (cofactor formula).
 
     Singular matrices give inf/NaN entries; callers check ``det`` or the condition first.
+    The shared :func:`metrology.adjustment.schur.inv_sym3_unguarded`.
     """
-    a, b, c = N[:, 0, 0], N[:, 0, 1], N[:, 0, 2]
-    d, e, f = N[:, 1, 1], N[:, 1, 2], N[:, 2, 2]
-    A = d * f - e * e
-    B = c * e - b * f
-    C = b * e - c * d
-    E = a * f - c * c
-    F = b * c - a * e
-    I_ = a * d - b * b
-    det = a * A + b * B + c * C
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = 1.0 / det
-    out = np.empty_like(N)
-    out[:, 0, 0] = A * r
-    out[:, 0, 1] = out[:, 1, 0] = B * r
-    out[:, 0, 2] = out[:, 2, 0] = C * r
-    out[:, 1, 1] = E * r
-    out[:, 1, 2] = out[:, 2, 1] = F * r
-    out[:, 2, 2] = I_ * r
-    return out, det
+    return inv_sym3_unguarded(N)
 
 
 def solve3_sym(Ninv: np.ndarray, g: np.ndarray) -> np.ndarray:

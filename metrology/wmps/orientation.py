@@ -163,7 +163,6 @@ class OrientationResult:
     history: tuple[float, ...] = field(default=())
 
     def to_dict(self) -> dict[str, Any]:
-        gt = self.global_test
         return jsonable({
             "kind": "wmps_orientation_calibration_result",
             "units": {"length": "mm", "angle": "rad"},
@@ -179,9 +178,7 @@ class OrientationResult:
                 "scale_bar": self.scale_residuals, "scale_bar_w": self.scale_w,
                 "scale_bar_redundancy": self.scale_redundancy,
             },
-            "global_test": {"variance_factor": gt.variance_factor, "dof": gt.dof,
-                            "statistic": gt.statistic, "lower": gt.lower, "upper": gt.upper,
-                            "alpha": gt.alpha, "passed": gt.passed},
+            "global_test": self.global_test.to_dict(),
             "variance_factor": self.variance_factor,
             "dof": self.dof,
             "n_observations": self.n_observations,

@@ -1,0 +1,221 @@
+"""Start values of a self-calibration.
+
+* start targets by linear trilateration (:func:`start_targets`), from ranges implied by the
+  data and a start layout;
+* home point estimated with the stations held fixed, several candidates at once
+  (:func:`estimate_home`);
+* alternative layouts for the multi-start (:func:`restart_layouts`) and the plausibility
+  test of a converged start (:func:`assess`, :func:`assess_fast`: a median-based s0 flags a
+  wrong local minimum).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.linalg import lapack
+
+from metrology.adjustment.schur import SchurLMResult, schur_lm
+from metrology.errors import GeometryError
+from metrology.multilateration._fast import FastFit
+from metrology.multilateration._problem import Problem
+from metrology.multilateration.model import (
+    Model,
+    frame_321,
+    linear_trilateration,
+    out_of_plane_spread,
+    pack,
+)
+
+if TYPE_CHECKING:
+    from metrology.multilateration.selfcal import SelfCalOptions
+
+_dposv = lapack.dposv
+
+
+def ranges(prob: Problem, stations: np.ndarray, home: np.ndarray, y: np.ndarray | None = None
+            ) -> np.ndarray:
+    """Absolute ranges per target and station implied by the data and a start layout."""
+    n = prob.n
+    yy = prob.y if y is None else y
+    yv = np.where(prob.valid, yy, np.nan)
+    rho0 = np.linalg.norm(home[..., None, :] - stations, axis=-1)  # (..., n)
+    rng = yv[..., :n] + rho0[..., None, :]
+    if prob.absolute:
+        a = yv[..., n:]
+        rng = np.where(np.isfinite(a), a, rng)
+    return rng
+
+
+def home_candidates(stations: np.ndarray) -> np.ndarray:
+    """Start values for the home point when none is given: (..., H, 3)."""
+    c = stations.mean(axis=-2)
+    X = stations - c[..., None, :]
+    _u, s, vt = np.linalg.svd(X, full_matrices=False)
+    ext = np.sqrt((s ** 2).sum(-1) / stations.shape[-2])[..., None]
+    cands = [c]
+    for k in range(3):
+        for f in (-0.5, 0.5):
+            cands.append(c + f * ext * vt[..., k, :])
+    return np.stack(cands, axis=-2)
+
+
+def start_targets(prob: Problem, stations: np.ndarray, home: np.ndarray) -> np.ndarray:
+    if stations.ndim == 2 and prob.all_valid:
+        T = start_targets_complete(prob, stations, home)
+        if T is not None:
+            return T
+    rng = ranges(prob, stations, home)
+    return linear_trilateration(stations, rng, home[..., None, :])
+
+
+def start_targets_complete(prob: Problem, stations: np.ndarray, home: np.ndarray
+                            ) -> np.ndarray | None:
+    """:func:`linear_trilateration` for one layout when every reading is present: the
+    design [-2 (B_i - c), 1] is then the same for all targets (one 4x4 solve for all).
+    Ranges from the absolute distances where given. None if the 4x4 system is singular."""
+    n = prob.n
+    c = stations.mean(axis=0)
+    Bc = stations - c
+    A = np.empty((n, 4))
+    A[:, :3] = -2.0 * Bc
+    A[:, 3] = 1.0
+    d0 = home - stations
+    rho0 = np.sqrt(np.einsum("ni,ni->n", d0, d0))
+    rng = prob.y[:, n:] if prob.absolute else prob.y + rho0
+    rhs = rng * rng - np.einsum("ni,ni->n", Bc, Bc)
+    N = A.T @ A
+    # the general routine's regularity test (det of the trace-scaled matrix)
+    if not abs(np.linalg.det(N / np.trace(N))) > 1e-14:
+        return None
+    _c, x, info = _dposv(N, A.T @ rhs.T)
+    if info != 0:
+        return None
+    return x[:3].T + c
+
+
+def estimate_home(prob: Problem, stations: np.ndarray, w: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Home point and targets with the stations held fixed, batched over starts.
+
+    stations (B, n, 3). Tries the candidates of :func:`home_candidates` at once and keeps
+    the cheapest per start. Returns (home (B, 3), targets (B, m, 3)).
+    """
+    Bn = stations.shape[0]
+    cand = home_candidates(stations)  # (B, H, 3)
+    H = cand.shape[1]
+    S = np.repeat(stations[:, None], H, axis=1)  # (B, H, n, 3)
+    T0 = start_targets(prob, S, cand)
+    n = prob.n
+    q_fixed = pack(S, cand)
+    model = Model(prob.y, n, prob.absolute, q_fixed, np.arange(3 * n, 3 * n + 3))
+    fit = schur_lm(model, cand, T0, w, max_iterations=30, xtol=1e-8)
+    cost = np.where(np.isfinite(fit.cost), fit.cost, np.inf)
+    best = np.argmin(cost, axis=1)
+    ar = np.arange(Bn)
+    return fit.theta[ar, best], fit.points[ar, best]
+
+
+def to_frame(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    return (X - t) @ R.T
+
+
+def restart_layouts(prob: Problem, S0: np.ndarray | None, H0: np.ndarray | None,
+                     opts: SelfCalOptions, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray | None, list[str]]:
+    """Alternative start layouts (B, n, 3) in the 321 frame, home starts (B, 3) (NaN =
+    estimate) and labels.
+
+    With a nominal layout: its out-of-plane stations mirrored (home kept, or estimated),
+    the nominal with the home estimated, and random perturbations (10 % of the extent).
+    Without one: random non-coplanar layouts scaled to the span of the lengths.
+    """
+    n = prob.n
+    lays: list[np.ndarray] = []
+    homes: list[np.ndarray] = []
+    labels: list[str] = []
+    nan3 = np.full(3, np.nan)
+    if S0 is not None:
+        Sm = S0.copy()
+        Sm[:, 2] *= -1
+        if H0 is not None:
+            lays.append(Sm)
+            homes.append(H0)
+            labels.append("nominal, stations mirrored in the B1-B2-B3 plane")
+            lays.append(S0)
+            homes.append(nan3)
+            labels.append("nominal, home point estimated")
+        lays.append(Sm)
+        homes.append(nan3)
+        labels.append("nominal, stations mirrored, home point estimated")
+        _spread, extent = out_of_plane_spread(S0)
+        for k in range(opts.multistart):
+            P = S0 + rng.uniform(-0.1, 0.1, S0.shape) * extent
+            R, t = frame_321(P)
+            lays.append(to_frame(R, t, P))
+            homes.append(nan3)
+            labels.append(f"random perturbation {k + 1}")
+    else:
+        yv = np.where(prob.valid[:, :n], prob.y[:, :n], np.nan)
+        span = float(np.nanmax(np.nanmax(yv, axis=0) - np.nanmin(yv, axis=0)))
+        if prob.absolute:
+            span = max(span, float(np.nanmax(np.where(prob.valid[:, n:], prob.y[:, n:],
+                                                      np.nan))))
+        scale = 1.2 * span
+        for k in range(max(opts.multistart, 1) * 4):
+            P = rng.uniform(-1, 1, (n, 3)) * scale
+            try:
+                R, t = frame_321(P)
+            except GeometryError:
+                continue
+            Q = to_frame(R, t, P)
+            if out_of_plane_spread(Q)[0] < 0.1 * scale:
+                continue
+            lays.append(Q)
+            homes.append(nan3)
+            labels.append(f"random layout {k + 1}")
+    return np.stack(lays), np.stack(homes), labels
+
+
+def robust_s0(prob: Problem, r: np.ndarray, w: np.ndarray, dof: int) -> np.ndarray:
+    """Median-based s0 (..,): median |v| sqrt(w) / (0.6745 sqrt(mean redundancy))."""
+    use = (w > 0)
+    z = np.where(use, np.abs(r) * np.sqrt(w), np.nan)
+    nobs = use.sum(axis=(-2, -1))
+    mean_r = max(dof, 1) / np.maximum(nobs, 1)
+    med = np.nanmedian(z.reshape(*z.shape[:-2], -1), axis=-1)
+    return med / (0.6745 * np.sqrt(mean_r))
+
+
+def assess(prob: Problem, fit: SchurLMResult, w: np.ndarray, m: int, label: str,
+            limit: float) -> tuple[bool, dict[str, Any]]:
+    """Is a converged solution plausible? A wrong local minimum leaves *most* residuals
+    large, so a median-based s0 above ``limit`` flags it (gross errors in a few readings
+    do not)."""
+    dof = int((w > 0).sum()) - 3 * m - 3 * prob.n + 3
+    rs0 = float(robust_s0(prob, fit.r, w, dof))
+    s02 = float(fit.cost) / max(dof, 1)
+    ok = bool(fit.status > 0) and rs0 <= limit
+    return ok, {"start": label, "status": int(fit.status), "iterations": int(fit.iterations),
+                "cost": float(fit.cost), "variance_factor": s02, "robust_s0": rs0,
+                "accepted": ok}
+
+
+def assess_fast(prob: Problem, fit: FastFit, w: np.ndarray, m: int, label: str,
+                 limit: float) -> tuple[bool, dict[str, Any]]:
+    """:func:`assess` for a :class:`FastFit` (the median by partition, no NaN pass)."""
+    nobs = int(np.count_nonzero(w))
+    dof = nobs - 3 * m - 3 * prob.n + 3
+    z = np.abs(fit.r * np.sqrt(w)).reshape(-1) if nobs == w.size else \
+        np.abs(fit.r[w > 0]) * np.sqrt(w[w > 0])
+    k = z.size // 2
+    part = np.partition(z, (k - 1, k) if z.size % 2 == 0 else k)
+    med = 0.5 * (part[k - 1] + part[k]) if z.size % 2 == 0 else part[k]
+    mean_r = max(dof, 1) / max(nobs, 1)
+    rs0 = float(med / (0.6745 * math.sqrt(mean_r)))
+    ok = fit.status > 0 and rs0 <= limit
+    return ok, {"start": label, "status": int(fit.status), "iterations": int(fit.iterations),
+                "cost": float(fit.cost), "variance_factor": float(fit.cost) / max(dof, 1),
+                "robust_s0": rs0, "accepted": bool(ok)}

@@ -13,9 +13,11 @@ Every failure is a :class:`~metrology.errors.DataError` or
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from scipy.linalg import lapack
 
 from metrology.adjustment.schur import condition_number, normal_blocks, reduce_normal
 from metrology.errors import DataError, GeometryError
@@ -25,6 +27,16 @@ from metrology.multilateration.model import Model, out_of_plane_spread, pack, un
 
 if TYPE_CHECKING:
     from metrology.multilateration.selfcal import SelfCalOptions
+
+
+_dposv = lapack.dposv
+
+
+@lru_cache(maxsize=16)
+def _eye(p: int) -> np.ndarray:
+    e = np.eye(p)
+    e.flags.writeable = False
+    return e
 
 
 def min_targets(n: int) -> int:
@@ -63,6 +75,13 @@ def raise_if_singular_start(Nred: np.ndarray, regular: np.ndarray, opts: SelfCal
         raise GeometryError(f"a target's 3x3 normal block is singular at the {at} "
                             "(its stations are coplanar or it sits on a station)",
                             field="lengths", reason="singular_target")
+    # cheap screen first: the Jacobi-scaled matrix has trace p, so its condition number
+    # is at most p * trace(scaled inverse) = p * sum_i N_ii (N^-1)_ii; the eigenvalues
+    # are computed only when that bound reaches the limit
+    p = Nred.shape[0]
+    _c, Q, info = _dposv(Nred, _eye(p))
+    if info == 0 and p * float(np.diagonal(Nred) @ np.diagonal(Q)) < opts.max_condition:
+        return
     cond = condition_number(Nred)
     if not cond < opts.max_condition:
         raise GeometryError(

@@ -5,10 +5,11 @@ Marquardt damping, 3x3 target blocks eliminated by the Schur complement), specia
 *one* multilateration problem so that a small network (4 stations x 20 targets: 80
 readings, 69 unknowns) is not dominated by numpy's per-call overhead:
 
-* one preallocated *augmented* design array ``A`` (m, 3 + p + 1, K): per target the
-  sqrt(w)-weighted derivatives w.r.t. the target (3 rows), the system parameters (p rows)
-  and the weighted residual (1 row), one column per observation slot; structural zeros are
-  written once, every iteration fills the non-zero pattern in place;
+* one preallocated *augmented* design array ``A`` (m, K, 3 + p + 1): per target the
+  sqrt(w)-weighted derivatives w.r.t. the target (3 columns), the system parameters (p
+  columns) and the weighted residual (1 column), one row per observation slot (so the
+  unit vectors are written in one contiguous pass); structural zeros are written once,
+  every iteration fills the non-zero pattern in place;
 * one batched product gives every target's [C_j | N_ts,j | b_t,j] and one BLAS product
   the summed [[N_ss, b_s], [., v^T W v]]; the Schur complement of that augmented matrix is
   the reduced system and its right-hand side at once;
@@ -100,11 +101,10 @@ class FastFit:
     """Outcome of :func:`fast_lm` with the Schur factors at the returned point.
 
     q (3n + 3,) full system vector; T (m, 3) targets; r (m, K) residuals (0 where unused);
-    A (m, 3 + p + 1, K) weighted augmented design; Cinv (m, 3, 3) inverse target blocks;
-    X = Cinv [N_ts | b_t] (m, 3, p + 1); Nred (p, p) undamped reduced normal matrix;
-    u (m, n, 3) unit vectors station -> target; rho0 (n,) dead paths |P_0 - B_i|;
-    cost v^T W v; history (iteration, cost, step); start_N the reduced normal matrix at
-    the start values (None if the first factorisation failed).
+    A (m, K, 3 + p + 1) weighted augmented design (observation-major); Cinv (m, 3, 3)
+    inverse target blocks; X = Cinv [N_ts | b_t] (m, 3, p + 1); Nred (p, p) undamped
+    reduced normal matrix; u (m, n, 3) unit vectors station -> target; rho0 (n,) dead
+    paths |P_0 - B_i|; cost v^T W v; history (iteration, cost, step).
     """
 
     q: np.ndarray
@@ -140,6 +140,8 @@ class FastProblem:
 
     Internally the unknowns live in one state vector z = [B_1..B_n, P_1..P_m, P_0]
     (3n + 3m + 3,) so that targets and home point share the distance computations.
+    The augmented design is held observation-major: A (m, K, 3 + p + 1), per slot the
+    weighted target derivatives, system derivatives and weighted residual.
     """
 
     def __init__(self, y: np.ndarray, w: np.ndarray, n: int, absolute: bool,
@@ -151,18 +153,25 @@ class FastProblem:
         self.y0 = y if all_valid else np.where(valid, y, 0.0)
         self.w = w
         self.sw = sw = np.sqrt(w)
-        self.swT = sw[:, None, :]
-        self.swT_n = self.swT[:, :, :n]
         (self.cols, self.p, self.st_rows, self.st_i, self.st_flat, self.h_c, self.h_all,
          self.h_rows, self.eye_p) = _structure(n, tuple(int(c) for c in cols))
         p = self.p
+        nst = self.st_i.size
         self.sw_st = sw[:, self.st_i]
+        self.swn3 = sw[:, :n, None]
+        self.nswn3 = -self.swn3
+        # flat positions (within one target's (K, p + 4) block) of the station entries
+        self.st_fidx = self.st_i * (p + 4) + 3 + np.arange(nst)
         if absolute:
-            self.sw_st_abs = sw[:, n + self.st_i]
+            self.nsw_st_abs = -sw[:, n + self.st_i]
+            self.swa3 = sw[:, n:, None]
+            self.st_fidx_abs = (n + self.st_i) * (p + 4) + 3 + np.arange(nst)
         # z index of each estimated parameter: stations as in q, home after the targets
         self.z_theta = np.where(self.cols < 3 * n, self.cols, self.cols + 3 * m)
         self.z_targets = slice(3 * n, 3 * n + 3 * m)
-        self.A = np.zeros((m, 3 + p + 1, K))
+        self.A = np.zeros((m, K, p + 4))
+        self.Af = self.A.reshape(m, K * (p + 4))
+        self.A2 = self.A.reshape(m * K, p + 4)
         # all readings present with one weight per kind: C_j = (w_rel + w_abs) G_j
         self.uniform_weight = 0.0
         if all_valid:
@@ -194,10 +203,9 @@ class FastProblem:
         """Residuals (m, K), unit vectors station -> point (m + 1, n, 3) (last row: home),
         distances (m + 1, n) (last row: dead paths)."""
         n = self.n
-        S = z[:3 * n].reshape(n, 3)
-        dT = z[3 * n:].reshape(-1, 1, 3) - S
+        dT = z[3 * n:].reshape(-1, 1, 3) - z[:3 * n].reshape(n, 3)
         d = np.sqrt(np.einsum("mni,mni->mn", dT, dT))
-        u = dT / d[..., None]
+        dT /= d[..., None]
         m = self.m
         if self.absolute:
             dm = d[:m]
@@ -205,38 +213,38 @@ class FastProblem:
         else:
             r = self.y0 - d[:m]
             r += d[m]
-        return r, u, d
+        return r, dT, d
 
-    def design(self, r: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Fill and return the weighted augmented design A (m, 3 + p + 1, K)."""
+    def design(self, r: np.ndarray, u: np.ndarray, rw: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Fill and return the weighted augmented design A (m, K, 3 + p + 1); ``rw`` the
+        weighted residuals r sqrt(w) if already computed."""
         n = self.n
         m = self.m
         A = self.A
         um = u[:m]
-        ut = um.transpose(0, 2, 1)
-        np.multiply(ut, self.swT_n, out=A[:, 0:3, :n])
+        np.multiply(um, self.swn3, out=A[:, :n, :3])
         g = u.reshape(m + 1, -1).take(self.st_flat, axis=1)
-        gm = g[:m]
-        V = g[m] - gm
+        V = g[m] - g[:m]
         V *= self.sw_st
-        A[:, self.st_rows, self.st_i] = V
-        u0t = u[m].T
-        if not self.h_all:
-            u0t = u0t[self.h_c]
-        np.multiply(u0t, self.swT_n, out=A[:, self.h_rows, :n])
-        np.negative(A[:, self.h_rows, :n], out=A[:, self.h_rows, :n])
+        self.Af[:, self.st_fidx] = V
+        u0 = u[m] if self.h_all else u[m][:, self.h_c]
+        np.multiply(u0, self.nswn3, out=A[:, :n, self.h_rows])
         if self.absolute:
-            np.multiply(ut, self.swT[:, :, n:], out=A[:, 0:3, n:])
-            A[:, self.st_rows, n + self.st_i] = -gm * self.sw_st_abs
-        np.multiply(r, self.sw, out=A[:, -1, :])
+            np.multiply(um, self.swa3, out=A[:, n:, :3])
+            self.Af[:, self.st_fidx_abs] = g[:m] * self.nsw_st_abs
+        if rw is None:
+            np.multiply(r, self.sw, out=A[:, :, -1])
+        else:
+            A[:, :, -1] = rw
         return A
 
     def normals(self, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-target [C | N_ts | b_t] (m, 3, 3 + p + 1) and the summed system block
         [[N_ss, b_s], [b_s^T, v^T W v]] (p + 1, p + 1)."""
-        M3 = A[:, :3] @ A.transpose(0, 2, 1)
-        As = A[:, 3:].transpose(1, 0, 2).reshape(self.p + 1, -1)
-        return M3, As @ As.T
+        M3 = A[:, :, :3].transpose(0, 2, 1) @ A
+        A2 = self.A2
+        return M3, (A2.T @ A2)[3:, 3:]
 
     def reduce(self, M3: np.ndarray, S: np.ndarray, lam: float = 0.0):
         """Schur complement of the augmented normal matrix (Marquardt damping ``lam``).
@@ -260,30 +268,35 @@ class FastProblem:
 
 def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations: int = 100,
             xtol: float = 1e-10, ftol: float = 1e-12,
-            check_start: Callable[[np.ndarray, np.ndarray], None] | None = None) -> FastFit:
+            check_start: Callable[[np.ndarray, np.ndarray], None] | None = None,
+            lam0: float = 0.0) -> FastFit:
     """Levenberg-Marquardt from (q0 (3n + 3,), T0 (m, 3)); see the module docstring.
 
     Gauss-Newton steps (lambda = 0) while they reduce the cost, Marquardt damping
     (lambda * diag N, from 1e-6 growing x10) after a rejected step.  ``check_start(N, ok)``
     is called with the undamped reduced normal matrix and the per-target regularity at
-    the start values (it may raise).
+    the start values (it may raise).  ``lam0`` > 0 damps from the first step (start
+    values known to be poor).
     """
     p = prob.p
+    m = prob.m
     zt = prob.z_theta
-    ztg = prob.z_targets
     sw = prob.sw
     z = prob.state(q0, T0)
     r, u, d = prob.evaluate(z)
     A = prob.design(r, u)
-    rw = A[:, -1, :]
+    rw = A[:, :, -1]
     cost = float(np.vdot(rw, rw))
     history: list[tuple[int, float, float]] = [(0, cost, float("nan"))]
     M3, S = prob.normals(A)
-    lam = 0.0
+    lam = lam0
     status = 0
     Cinv = X = R = None
     fresh = False  # Cinv, X, R are the undamped factors at the current point
     size = float(np.abs(z).max())
+    dz = np.zeros_like(z)  # the step in the state layout (zero at fixed parameters)
+    dzT = dz[prob.z_targets].reshape(m, 3)
+    e = np.ones(p + 1)  # [-dth, 1]
     it = 0
     for it in range(1, max_iterations + 1):
         if it == 1:
@@ -293,12 +306,16 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
             R = S - Nts.reshape(-1, p + 1).T @ X.reshape(-1, p + 1)
             if check_start is not None:
                 check_start(R[:p, :p], okb)
+            if lam > 0:
+                Cinv, X, R = prob.reduce(M3, S, lam)
         else:
             Cinv, X, R = prob.reduce(M3, S, lam)
         _c, dth, info = _dposv(R[:p, :p], R[:p, p])
         if info == 0:
-            dP = X[:, :, p] - X[:, :, :p] @ dth
-            step = max(float(np.abs(dth).max()), float(np.abs(dP).max()))
+            dz[zt] = dth
+            np.negative(dth, out=e[:p])
+            np.matmul(X, e, out=dzT)  # X[:, :, p] - X[:, :, :p] @ dth
+            step = float(np.abs(dz).max())
             ok = step < np.inf
         else:
             ok = False
@@ -311,23 +328,21 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
             continue
         if step <= 1e-4 * size:
             size = float(np.abs(z).max())
-            predicted = float(dth @ S[:p, p] + np.vdot(dP, M3[:, :, -1]))
+            predicted = float(dth @ S[:p, p] + np.vdot(dzT, M3[:, :, -1]))
             if step <= xtol * (xtol + size) or predicted <= ftol * cost:
                 # at the minimum (the step is at round-off level): keep the current point
                 status = 1 if step <= xtol * (xtol + size) else 2
                 history.append((it, cost, step))
                 fresh = lam == 0.0
                 break
-        z_new = z.copy()
-        z_new[zt] += dth
-        z_new[ztg] += dP.reshape(-1)
+        z_new = z + dz
         r2, u2, d2 = prob.evaluate(z_new)
         rw2 = r2 * sw
         cost2 = float(np.vdot(rw2, rw2))
         if cost2 <= cost:  # False for NaN
             reduction = cost - cost2
             z, r, u, d, cost = z_new, r2, u2, d2, cost2
-            A = prob.design(r, u)
+            A = prob.design(r, u, rw2)
             M3, S = prob.normals(A)
             lam = 0.0 if lam < 1e-9 else lam * 0.1
             history.append((it, cost, step))
@@ -347,7 +362,6 @@ def fast_lm(prob: FastProblem, q0: np.ndarray, T0: np.ndarray, *, max_iterations
         Cinv, X, R = prob.reduce(M3, S, 0.0)
     if not prob.all_valid:
         r = np.where(prob.valid, r, 0.0)
-    m = prob.m
     return FastFit(prob.q_of(z), prob.targets_of(z).copy(), r, A, Cinv, X, R[:p, :p],
                    u[:m], d[m], cost, status, it, history)
 
@@ -386,10 +400,10 @@ def fast_statistics(prob: FastProblem, fit: FastFit) -> FastStatistics:
     Cinv = fit.Cinv
     Qtt = Cinv + (E @ Qss) @ Et
     A = fit.A
-    at = A[:, :3]
-    Z = A[:, 3:3 + p] - Et @ at
-    h = np.einsum("mpk,mpk->mk", Z, Qss @ Z)
-    h += np.einsum("mik,mik->mk", at, Cinv @ at)
+    at = A[:, :, :3]
+    Z = A[:, :, 3:3 + p] - at @ E
+    h = np.einsum("mkp,mkp->mk", Z @ Qss, Z)
+    h += np.einsum("mki,mki->mk", at @ Cinv, at)
     if prob.uniform_weight:
         # C_j = w G_j with G_j = sum_i u u^T over all stations: PDOP from C^-1 directly
         tr = np.einsum("mii->m", Cinv)
@@ -400,7 +414,7 @@ def fast_statistics(prob: FastProblem, fit: FastFit) -> FastStatistics:
         pd = np.sqrt(np.abs(np.einsum("mii->m", Ginv)))
         if not okg.all():
             pd = np.where(okg, pd, np.inf)
-    return FastStatistics(Qss, Qtt, h, A[:, -1, :].copy(), pd)
+    return FastStatistics(Qss, Qtt, h, A[:, :, -1].copy(), pd)
 
 
 def frozen_newton(y: np.ndarray, w: np.ndarray, n: int, absolute: bool, cols: np.ndarray,

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from scipy.linalg import lapack
 
 from metrology.adjustment.schur import SchurLMResult, schur_lm
 from metrology.errors import GeometryError
-from metrology.multilateration._fast import FastFit
+from metrology.multilateration._fast import FastFit, FastProblem, fast_lm
 from metrology.multilateration._problem import Problem
 from metrology.multilateration.model import (
     Model,
@@ -84,14 +85,21 @@ def start_targets_complete(prob: Problem, stations: np.ndarray, home: np.ndarray
     A[:, 3] = 1.0
     d0 = home - stations
     rho0 = np.sqrt(np.einsum("ni,ni->n", d0, d0))
-    rng = prob.y[:, n:] if prob.absolute else prob.y + rho0
-    rhs = rng * rng - np.einsum("ni,ni->n", Bc, Bc)
+    if prob.absolute:
+        rng = prob.y[:, n:] * prob.y[:, n:]
+    else:
+        rng = prob.y + rho0
+        rng *= rng
+    rng -= np.einsum("ni,ni->n", Bc, Bc)
     N = A.T @ A
-    # the general routine's regularity test (det of the trace-scaled matrix)
-    if not abs(np.linalg.det(N / np.trace(N))) > 1e-14:
-        return None
-    _c, x, info = _dposv(N, A.T @ rhs.T)
+    cf, x, info = _dposv(N, A.T @ rng.T)
     if info != 0:
+        return None
+    # the general routine's regularity test: det of the trace-scaled matrix, here from
+    # the Cholesky factor (det N = prod(diag L)^2)
+    dg = cf.diagonal().tolist()
+    tr = float(N.trace())
+    if not abs((dg[0] * dg[1] * dg[2] * dg[3] / (tr * tr)) ** 2) > 1e-14:
         return None
     return x[:3].T + c
 
@@ -116,6 +124,37 @@ def estimate_home(prob: Problem, stations: np.ndarray, w: np.ndarray
     best = np.argmin(cost, axis=1)
     ar = np.arange(Bn)
     return fit.theta[ar, best], fit.points[ar, best]
+
+
+def estimate_home_lean(prob: Problem, stations: np.ndarray, w: np.ndarray
+                       ) -> np.ndarray | None:
+    """Home point for one layout (n, 3) with the stations held fixed, from the first
+    candidate of :func:`home_candidates` (the station centroid) only, by the lean solver.
+
+    The common case of the service's call (nominal layout, no home point): one small
+    solve instead of :func:`estimate_home`'s batch of candidates. Returns the home point
+    (3,), or None if that solve failed (the caller then uses :func:`estimate_home`)."""
+    n = prob.n
+    c = stations.mean(axis=0)
+    T0 = start_targets(prob, stations, c)
+    hp = FastProblem(prob.y, w, n, prob.absolute, _home_cols(n))
+    # a start value only: loose tolerances (the cost plateaus within 0.1 %), damped from
+    # the first step (the centroid is far from the home point)
+    fit = fast_lm(hp, pack(stations, c), T0, max_iterations=30, xtol=1e-6, ftol=1e-3,
+                  lam0=1e-2)
+    H = fit.q[3 * n:]
+    # a start value only: as in estimate_home, the end point counts even if the 30
+    # iterations did not reach the (loose) tolerance, as long as the cost went down
+    if fit.status < 0 or not (np.all(np.isfinite(H)) and fit.cost <= fit.history[0][1]):
+        return None
+    return H
+
+
+@lru_cache(maxsize=64)
+def _home_cols(n: int) -> np.ndarray:
+    c = np.arange(3 * n, 3 * n + 3)
+    c.flags.writeable = False
+    return c
 
 
 def to_frame(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:

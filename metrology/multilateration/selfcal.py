@@ -35,7 +35,7 @@ import numpy as np
 
 from metrology.adjustment.schur import TERMINATION, SchurLMResult
 from metrology.adjustment.statistics import GlobalTest, baarda_critical, global_test
-from metrology.errors import ConvergenceError, DataError
+from metrology.errors import ConvergenceError, DataError, GeometryError
 from metrology.multilateration._checks import (
     check_final_condition,
     check_nominal,
@@ -60,6 +60,7 @@ from metrology.multilateration._start import (
     assess,
     assess_fast,
     estimate_home,
+    estimate_home_lean,
     restart_layouts,
     start_targets,
     to_frame,
@@ -296,21 +297,43 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
     fprob: FastProblem | None = None
     diag: tuple[np.ndarray, np.ndarray] | None = None  # lowest-cost end point (diagnosis)
     if S0 is not None:
-        if H0 is None:
-            H0b, T0b = estimate_home(prob, S0[None], w0)
-            H0s, T0 = H0b[0], T0b[0]
-        else:
-            H0s = H0
-            T0 = start_targets(prob, S0, H0)
         fprob = FastProblem(prob.y, w0, n, prob.absolute, prob.cols)
 
         def check_start(N: np.ndarray, regular: np.ndarray) -> None:
             raise_if_singular_start(N, regular, opts)
 
-        fit = fast = fast_lm(fprob, pack(S0, H0s), T0, max_iterations=opts.max_iterations,
-                             xtol=opts.tolerance, check_start=check_start)
-        good, info = assess_fast(prob, fast, w0, m, "nominal", opts.wrong_minimum_factor)
-        attempts.append(info)
+        good = False
+        if H0 is None:
+            # common case first: the home point from the centroid start (stations fixed)
+            # and the targets trilaterated from it; the batched candidates of
+            # estimate_home only if that start does not lead to a plausible solution
+            H0l = estimate_home_lean(prob, S0, w0)
+            if H0l is not None:
+                try:
+                    fit = fast = fast_lm(fprob, pack(S0, H0l), start_targets(prob, S0, H0l),
+                                         max_iterations=opts.max_iterations,
+                                         xtol=opts.tolerance, check_start=check_start)
+                except GeometryError:
+                    fit = fast = None
+                if fast is not None:
+                    good, info = assess_fast(prob, fast, w0, m, "nominal",
+                                             opts.wrong_minimum_factor)
+                    if not good:
+                        info["start"] = "nominal, home point from the station centroid"
+                        fit = fast = None
+                    attempts.append(info)
+        if not good:
+            if H0 is None:
+                H0b, T0b = estimate_home(prob, S0[None], w0)
+                H0s, T0 = H0b[0], T0b[0]
+            else:
+                H0s = H0
+                T0 = start_targets(prob, S0, H0)
+            fit = fast = fast_lm(fprob, pack(S0, H0s), T0, max_iterations=opts.max_iterations,
+                                 xtol=opts.tolerance, check_start=check_start)
+            good, info = assess_fast(prob, fast, w0, m, "nominal", opts.wrong_minimum_factor)
+            attempts.append(info)
+        assert fast is not None
         best_q, best_T = fast.q, fast.T
         need_restart = not good
     else:

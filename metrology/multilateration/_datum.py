@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.schur import schur_covariance
 from metrology.multilateration._problem import Problem
-from metrology.multilateration._serial import jsonable
 from metrology.multilateration._stats import Stats
 from metrology.multilateration.model import Model, inner_constraints, pack, rigid_fit, unpack
 

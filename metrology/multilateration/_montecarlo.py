@@ -6,10 +6,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.schur import SchurCovariance, schur_lm
 from metrology.multilateration._fast import frozen_newton
 from metrology.multilateration._problem import Problem
-from metrology.multilateration._serial import jsonable
 from metrology.multilateration.model import Model, pack, rigid_fit, unpack
 
 if TYPE_CHECKING:

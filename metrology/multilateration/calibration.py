@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from metrology.multilateration._serial import array_or_nan, jsonable
+from metrology._json import array_or_nan, jsonable
 from metrology.multilateration.model import columns_from_names
 
 

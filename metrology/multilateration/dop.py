@@ -67,7 +67,7 @@ class PdopGrid:
     values: np.ndarray
 
     def to_dict(self) -> dict:
-        from metrology.multilateration._serial import jsonable
+        from metrology._json import jsonable
 
         return jsonable({"x": self.x, "y": self.y, "z": self.z, "values": self.values})
 

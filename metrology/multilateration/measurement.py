@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.schur import inv_sym3
 from metrology.errors import DataError
-from metrology.multilateration._serial import jsonable
 from metrology.multilateration.calibration import MultilaterationCalibration
 from metrology.multilateration.model import linear_trilateration
 

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.schur import (
     condition_number,
     normal_blocks,
@@ -20,7 +21,6 @@ from metrology.adjustment.schur import (
     schur_covariance,
 )
 from metrology.errors import DataError, GeometryError
-from metrology.multilateration._serial import jsonable
 from metrology.multilateration.dop import PdopGrid, pdop, pdop_grid
 from metrology.multilateration.model import (
     Model,

@@ -33,6 +33,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.schur import TERMINATION, SchurLMResult
 from metrology.adjustment.statistics import GlobalTest, baarda_critical, global_test
 from metrology.errors import ConvergenceError, DataError, GeometryError
@@ -54,7 +55,6 @@ from metrology.multilateration._rejection import (
     readmit_rejected,
     reweight,
 )
-from metrology.multilateration._serial import jsonable
 from metrology.multilateration._solve import q_of, select, solve
 from metrology.multilateration._start import (
     assess,

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from metrology._json import array_or_nan, jsonable
 from metrology.errors import DataError
-from metrology.wmps._linalg import from_jsonable, jsonable
 from metrology.wmps.model import Transmitter
 
 __all__ = ["PARAMETERISATION", "WmpsCalibration", "pose_parameter_names"]
@@ -119,7 +119,7 @@ class WmpsCalibration:
             vf = d["variance_factor"]
             return cls(
                 transmitters=tuple(Transmitter.from_dict(x) for x in d["transmitters"]),
-                covariance=from_jsonable(d["covariance"]),
+                covariance=array_or_nan(d["covariance"]),
                 parameter_names=tuple(d["parameter_names"]),
                 datum=str(d["datum"]),
                 datum_type=str(d["datum_type"]),

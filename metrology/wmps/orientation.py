@@ -28,6 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.statistics import (
     GlobalTest,
     baarda_critical,
@@ -36,7 +37,6 @@ from metrology.adjustment.statistics import (
     standardised_residuals,
 )
 from metrology.errors import ConvergenceError, DataError, GeometryError
-from metrology.wmps._linalg import jsonable
 from metrology.wmps.calibration import WmpsCalibration, pose_parameter_names
 from metrology.wmps.model import (
     Transmitter,

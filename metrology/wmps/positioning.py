@@ -37,9 +37,10 @@ from typing import Any, Literal
 
 import numpy as np
 
+from metrology._json import jsonable
 from metrology.adjustment.statistics import baarda_critical
 from metrology.errors import DataError
-from metrology.wmps._linalg import inv3_sym, jsonable
+from metrology.wmps._linalg import inv3_sym
 from metrology.wmps.calibration import WmpsCalibration
 from metrology.wmps.model import (
     ModelEval,

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from metrology._json import array_or_nan, jsonable
 from metrology.errors import DataError
-from metrology.wmps._linalg import from_jsonable, jsonable
 from metrology.wmps.model import Transmitter, wrap_2pi, wrap_pi
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -203,6 +203,6 @@ class ReferenceField:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ReferenceField:
-        return cls(from_jsonable(d["positions"]), from_jsonable(d["sigma"]),
+        return cls(array_or_nan(d["positions"]), array_or_nan(d["sigma"]),
                    np.array(d["n_scans"], int), floor=float(d.get("floor", 0.0)),
                    notes=tuple(d.get("notes", ())))

@@ -136,9 +136,8 @@ def _submit(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    logging.getLogger("httpx").setLevel(logging.WARNING)
+def build_parser() -> argparse.ArgumentParser:
+    """The ``lvmcal`` command line (also checked against docker-compose.yml by a test)."""
     p = argparse.ArgumentParser(prog="lvmcal", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -154,11 +153,19 @@ def main(argv: list[str] | None = None) -> int:
     sp = sub.add_parser("audit-verify")
     sp.add_argument("--versions", action="store_true",
                     help="also re-hash every calibration version's content and covariance")
+    sp = sub.add_parser("replay", help="recompute every calibration version of a network")
+    sp.add_argument("network")
     sp = sub.add_parser("submit")
     sp.add_argument("file")
     sp.add_argument("--url", default="http://127.0.0.1:8000")
     sp.add_argument("--timeout", type=float, default=300)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    args = build_parser().parse_args(argv)
     if args.cmd == "migrate":
         migrate()
         return 0

@@ -232,3 +232,22 @@ def test_a_crash_after_storing_reruns_without_a_second_version(client, network, 
     assert count == {"CalibrationVersion": 1, "JobResult": 1}
     assert actions.count("version.created") == 1 and actions.count("job.succeeded") == 1
     assert client.get(f"/v1/networks/{network}/versions/1/report.pdf").status_code == 200
+
+
+def test_replay_and_audit_verify_commands(client, network, env):
+    import os
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(4)
+    st, home, tg = selfcal_truth(rng, m=12)
+    assert _run(client, selfcal_upload(network, relative_lengths(st, home, tg, 0.001, rng),
+                                       0.001, nominal=st))["status"] == "succeeded"
+    run_env = {**os.environ, **env}
+    for args in (["replay", network], ["audit-verify", "--versions"]):
+        r = subprocess.run([sys.executable, "-m", "service.cli", *args], env=run_env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, (args, r.stdout[-2000:], r.stderr[-2000:])
+    r = subprocess.run([sys.executable, "-m", "service.cli", "replay", "no-such-network"],
+                       env=run_env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1  # nothing to reproduce is not a success

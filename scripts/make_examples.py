@@ -219,36 +219,13 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _angles(theta: np.ndarray) -> list:
-    """(t, 2) scan angles of one receiver -> wire pairs (null = not seen)."""
-    return [[None if not np.isfinite(v) else float(v) for v in pair] for pair in theta]
-
-
 def wmps_orientation(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
     """4 transmitters, 12 control points + 20 free receivers, one blunder (the job runner)."""
-    from metrology.wmps import rotation_to_vector
-    from metrology.wmps.simulate import calibration_scenario
     from service.usecases.runners.wmps import run_orientation
+    from tests.support.wmps_sessions import orientation_upload
 
-    sc = calibration_scenario(rng, n_transmitters=4, n_control=12, n_free=20)
-    theta = sc.theta.copy()
-    theta[3, 1, 0] += 2e-4  # a blunder for data snooping
-    c = len(sc.control.receiver)
-    sig = np.broadcast_to(np.asarray(sc.control.sigma, float).reshape(c, -1), (c, 3)).max(1)
-    ctrl = {int(i): (xyz, s) for i, xyz, s in zip(sc.control.receiver, sc.control.xyz, sig,
-                                                   strict=True)}
-    receivers = []
-    for i, row in enumerate(theta):
-        r: dict[str, Any] = {"id": f"R{i:02d}", "angles": _angles(row)}
-        if i in ctrl:
-            r["control_point"] = {"coordinates": ctrl[i][0].tolist(), "sigma": float(ctrl[i][1])}
-        receivers.append(r)
-    upload = {**_meta(NETWORK_WM, "wmps.orientation"), "data": {
-        "transmitters": [{"id": f"T{i + 1}", "planes": t.planes.tolist(),
-                          "nominal_pose": {"rotation_vector": rotation_to_vector(t.R).tolist(),
-                                           "translation": t.T.tolist()}}
-                         for i, t in enumerate(sc.transmitters_nominal)],
-        "receivers": receivers, "sigma_angle": float(sc.sigma)}}
+    sc, upload = orientation_upload(NETWORK_WM["id"], rng=rng, blunder=(3, 1, 0, 2e-4))
+    upload.update(_meta(NETWORK_WM, "wmps.orientation"))
     ctx = _ctx("wmps.orientation", upload, NETWORK_WM)
     outcome = run_orientation(ctx)
     _WMPS["truth"], _WMPS["calibration"] = sc.transmitters_true, outcome.calibration
@@ -261,41 +238,20 @@ _WMPS: dict[str, Any] = {}
 def wmps_measurement(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
     """60 points in 3 regions, 3 reference receivers (40 scans each), dynamic weights; 5
     points double as reference points measured by a laser tracker (u = 0.01 mm)."""
-    from metrology.wmps.simulate import RegionalSigma, simulate_scans
     from service.usecases.runners.wmps import run_measure
+    from tests.support.wmps_sessions import measure_upload
 
     if "calibration" not in _WMPS:
         wmps_orientation(rng)
     truth, cal = _WMPS["truth"], _WMPS["calibration"]
-    t = len(truth)
-    centres = np.array([[1500.0, 1500.0, 800.0], [3000.0, 3500.0, 1200.0],
-                        [4500.0, 2000.0, 1600.0]])
-    smap = RegionalSigma(centres, rng.uniform(5e-6, 4e-5, (3, t, 2)))
-    scans = simulate_scans(truth, centres, smap, rng, n_scans=40)
-    pts = centres[np.arange(60) % 3] + rng.uniform(-400, 400, (60, 3))
-    theta = simulate_scans(truth, pts, smap, rng)
-    tracker = pts[:5] + rng.normal(0, 0.01, (5, 3))
-    upload = {**_meta(NETWORK_WM, "wmps.measure"), "data": {
-        "transmitter_ids": [f"T{i + 1}" for i in range(t)],
-        "references": [{"id": "ABC"[i], "position": centres[i].tolist(),
-                        "scans": [_angles(one) for one in s]} for i, s in enumerate(scans)],
-        "receivers": [{"id": f"P{i:02d}", "angles": _angles(row)}
-                      for i, row in enumerate(theta)],
-        "reference_points": [{"index": i, "coordinates": tracker[i].tolist(),
-                              "uncertainty": 0.01} for i in range(5)],
-        "weighting": "dynamic-nearest"}}
+    _, upload = measure_upload(NETWORK_WM["id"], truth, rng, n_points=60, reference_points=5)
+    upload.update(_meta(NETWORK_WM, "wmps.measure"))
     version = {"id": "ver-w0001", "number": 1, "status": "active",
                "parameters": cal.parameters, "parameter_names": cal.parameter_names,
                "datum": cal.datum, "variance_factor": cal.variance_factor, "dof": cal.dof,
                "covariance": cal.covariance, "content_sha256": "1" * 64}
     ctx = _ctx("wmps.measure", upload, NETWORK_WM, version)
     return ctx, run_measure(ctx)
-
-
-def C_json(a: np.ndarray) -> list:
-    from service.reports.checks import jsonable
-
-    return jsonable(np.asarray(a))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,7 @@
-"""wMPS sessions (wire format) built from the engine's simulator with known truth."""
+"""wMPS sessions (wire format) built from the engine's simulator with known truth.
+
+Used by the tests and by scripts/make_examples.py.
+"""
 
 from __future__ import annotations
 
@@ -13,15 +16,24 @@ def _angles(theta: np.ndarray) -> list:
     return [[None if np.isnan(v) else float(v) for v in pair] for pair in theta]
 
 
-def orientation_upload(network_id: str, seed: int = 0, n_transmitters: int = 4):
-    """(scenario, upload) for a calibration from control points with known coordinates."""
-    sc = calibration_scenario(np.random.default_rng(seed), n_transmitters=n_transmitters)
+def orientation_upload(network_id: str, seed: int = 0, n_transmitters: int = 4, *,
+                       rng: np.random.Generator | None = None,
+                       blunder: tuple[int, int, int, float] | None = None):
+    """(scenario, upload) for a calibration from control points with known coordinates.
+
+    ``blunder = (receiver, transmitter, plane, rad)`` adds a gross error to one scan angle.
+    """
+    rng = np.random.default_rng(seed) if rng is None else rng
+    sc = calibration_scenario(rng, n_transmitters=n_transmitters)
+    theta = sc.theta.copy()
+    if blunder is not None:
+        theta[blunder[:3]] += blunder[3]
     c = len(sc.control.receiver)
     sig = np.broadcast_to(np.asarray(sc.control.sigma, float).reshape(c, -1), (c, 3)).max(1)
     ctrl = {int(i): (xyz, s) for i, xyz, s in zip(sc.control.receiver, sc.control.xyz, sig,
                                                    strict=True)}
     receivers = []
-    for i, row in enumerate(sc.theta):
+    for i, row in enumerate(theta):
         r = {"id": f"R{i}", "angles": _angles(row)}
         if i in ctrl:
             r["control_point"] = {"coordinates": ctrl[i][0].tolist(), "sigma": float(ctrl[i][1])}
@@ -38,8 +50,13 @@ def orientation_upload(network_id: str, seed: int = 0, n_transmitters: int = 4):
 
 
 def measure_upload(network_id: str, transmitters, rng: np.random.Generator, *,
-                   n_points: int = 30, weighting: str = "dynamic-nearest"):
-    """(true points, upload): 3 reference receivers with 40 scans each, region-wise noise."""
+                   n_points: int = 30, weighting: str = "dynamic-nearest",
+                   reference_points: int = 0, tracker_sigma: float = 0.01):
+    """(true points, upload): 3 reference receivers with 40 scans each, region-wise noise.
+
+    The first ``reference_points`` points are also given as reference points, measured by a
+    laser tracker with standard uncertainty ``tracker_sigma`` (mm) per axis.
+    """
     t = len(transmitters)
     centres = np.array([[1500.0, 1500.0, 800.0], [3000.0, 3500.0, 1200.0],
                         [4500.0, 2000.0, 1600.0]])
@@ -57,4 +74,9 @@ def measure_upload(network_id: str, transmitters, rng: np.random.Generator, *,
                      "receivers": [{"id": f"P{i}", "angles": _angles(row)}
                                    for i, row in enumerate(theta)],
                      "weighting": weighting}}
+    if reference_points:
+        tracker = pts[:reference_points] + rng.normal(0, tracker_sigma, (reference_points, 3))
+        body["data"]["reference_points"] = [
+            {"index": i, "coordinates": p.tolist(), "uncertainty": tracker_sigma}
+            for i, p in enumerate(tracker)]
     return pts, body

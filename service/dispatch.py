@@ -18,6 +18,7 @@ from sqlalchemy import and_, or_, select, update
 from service.db.engine import unit_of_work
 from service.db.models import Job, utcnow
 from service.settings import get_settings
+from service.usecases.jobs import versions_needing_reports
 
 log = logging.getLogger(__name__)
 TASK_NAME = "lvmcal.run_job"
@@ -65,19 +66,11 @@ def reconcile_once() -> int:
     sent = 0
     for job_id in jobs_to_republish():
         sent += publish_job(job_id)
-    if _versions_missing_reports():
+    if versions_needing_reports(limit=1):
         from workers.celery_app import get_celery
 
         get_celery().send_task("lvmcal.backfill_version_reports")
     return sent
-
-
-def _versions_missing_reports() -> bool:
-    from service.registry.export import versions_missing_reports
-
-    older = utcnow() - timedelta(seconds=get_settings().stale_after_s)
-    with unit_of_work() as db:
-        return bool(versions_missing_reports(db, older, limit=1))
 
 
 class Reconciler:

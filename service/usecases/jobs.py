@@ -185,13 +185,18 @@ def execute_job(job_id: str, worker: str,
             return "failed"
 
 
-def backfill_version_reports(limit: int = 5) -> int:
-    """Render reports of versions whose worker died before doing so; returns how many."""
+def versions_needing_reports(limit: int = 5) -> list[str]:
+    """Versions older than ``stale_after_s`` whose report was never stored."""
     from service.registry.export import versions_missing_reports
 
     older = utcnow() - timedelta(seconds=get_settings().stale_after_s)
     with unit_of_work() as db:
-        ids = versions_missing_reports(db, older, limit)
+        return versions_missing_reports(db, older, limit)
+
+
+def backfill_version_reports(limit: int = 5) -> int:
+    """Render reports of versions whose worker died before doing so; returns how many."""
+    ids = versions_needing_reports(limit)
     for version_id in ids:
         _store_version_report(version_id)
     return len(ids)

@@ -5,9 +5,12 @@ Run:  .venv/bin/python bench/bench_multilateration.py [--quick]
 Every figure is measured in the same run as its baseline (same data, same start values):
 
 1. one 4-station x 20-target self-calibration (Table 1 setup, starts truth +- 200 mm)
-   vs a straightforward scipy.optimize.least_squares calibration of the same problem from
-   the same start values (method "lm", MINPACK, the fastest of its methods here, analytic
-   vectorised Jacobian, plus its start targets and the covariance s0^2 (J^T J)^-1);
+   vs two scipy.optimize.least_squares calibrations of the same problem from the same start
+   values, each with the analytic vectorised Jacobian, its start targets and the covariance
+   s0^2 (J^T J)^-1: the *straightforward* one (least_squares with its defaults: method
+   "trf", tolerances 1e-8; the issue's reference, "about 4 ms" on this machine) and a
+   *tuned* one (method "lm", MINPACK, the fastest of its methods here, xtol 1e-10 as ours,
+   ftol 1e-12);
 2. 1000 Monte Carlo trials (GUM S1) batched vs a Python loop of those calibrations (fair:
    each from the start values; strict: each least_squares started at the solution);
 3. 8 stations x 10,000 targets with the full covariance of the system parameters vs
@@ -111,15 +114,21 @@ def _baseline_start(nom, h0, L):
     return S0, H0, T0
 
 
-def _baseline_calibration(L, nom, h0, cols, n=4, with_covariance=True):
-    """One straightforward least_squares calibration: start values, MINPACK LM with the
-    analytic Jacobian (xtol 1e-10 as self_calibrate's default step tolerance, ftol 1e-12),
-    and the covariance s0^2 (J^T J)^-1 of the system parameters from its Jacobian."""
+def _baseline_calibration(L, nom, h0, cols, n=4, with_covariance=True, tuned=True):
+    """One least_squares calibration: start values, the solve with the analytic Jacobian
+    and the covariance s0^2 (J^T J)^-1 of the system parameters from its Jacobian.
+
+    tuned=False is the straightforward call (least_squares' defaults: "trf", ftol = xtol =
+    gtol = 1e-8); tuned=True uses MINPACK LM with xtol 1e-10 (self_calibrate's default step
+    tolerance) and ftol 1e-12."""
     m = L.shape[0]
     S0, H0, T0 = _baseline_start(nom, h0, L)
     x0 = np.concatenate([pack(S0, H0)[cols], T0.ravel()])
     fun, jac = _baseline_fun(n, m, L, cols)
-    res = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-10, ftol=1e-12)
+    if tuned:
+        res = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-10, ftol=1e-12)
+    else:
+        res = least_squares(fun, x0, jac=jac)
     cov = None
     if with_covariance:
         J = res.jac
@@ -130,38 +139,46 @@ def _baseline_calibration(L, nom, h0, cols, n=4, with_covariance=True):
 
 
 def bench_single(repeats: int) -> dict:
+    """Case 1; every session is solved by all contenders in turn (same data, same starts)."""
     S, H = paper_layout()
     cols = free_columns(4, "321")
-    t_ours = t_core = t_base = t_home = 0.0
-    agree = sig_agree = 0.0
+    t = dict.fromkeys(("straight", "tuned", "ours", "home", "core"), 0.0)
+    diff = dict.fromkeys(("straight", "tuned"), 0.0)
+    sdiff = dict.fromkeys(("straight", "tuned"), 0.0)
     for k in range(repeats):
         rng = np.random.default_rng(k)
         T = random_targets(20, rng)
         L, _ = exact_lengths(S, H, T)
         L = L + SIGMA * rng.standard_normal(L.shape)
         nom, h0, S0, H0, T0 = _start(S, H, L, rng, 200.0)
-        t = time.perf_counter()
-        base, cov_base = _baseline_calibration(L, nom, h0, cols)
-        t_base += time.perf_counter() - t
-        t = time.perf_counter()
+        base = {}
+        for name, tuned in (("straight", False), ("tuned", True)):
+            t0 = time.perf_counter()
+            base[name] = _baseline_calibration(L, nom, h0, cols, tuned=tuned)
+            t[name] += time.perf_counter() - t0
+        t0 = time.perf_counter()
         res = self_calibrate(L, SIGMA, nominal=nom, home=h0)
-        t_ours += time.perf_counter() - t
-        t = time.perf_counter()
+        t["ours"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
         self_calibrate(L, SIGMA, nominal=nom)  # the service's call: home point estimated
-        t_home += time.perf_counter() - t
+        t["home"] += time.perf_counter() - t0
         prob = FastProblem(L, np.full(L.shape, 1 / SIGMA ** 2), 4, False, cols)
-        t = time.perf_counter()
+        t0 = time.perf_counter()
         core = fast_lm(prob, pack(S0, H0), T0)
-        t_core += time.perf_counter() - t
-        assert core.status > 0 and res.converged and base.success
-        agree = max(agree, float(np.max(np.abs(base.x[:9] - res.parameters))))
-        sig_agree = max(sig_agree, float(np.max(np.abs(
-            np.sqrt(np.diag(cov_base) / np.diag(res.covariance)) - 1))))
-    return {"baseline_ms": 1e3 * t_base / repeats, "ours_ms": 1e3 * t_ours / repeats,
-            "core_ms": 1e3 * t_core / repeats, "home_estimated_ms": 1e3 * t_home / repeats,
-            "ratio_full": t_base / t_ours, "ratio_core": t_base / t_core,
-            "ratio_home": t_base / t_home, "max_param_diff_mm": agree,
-            "max_sigma_rel_diff": sig_agree}
+        t["core"] += time.perf_counter() - t0
+        assert core.status > 0 and res.converged
+        for name, (b, cov_b) in base.items():
+            assert b.success
+            diff[name] = max(diff[name], float(np.max(np.abs(b.x[:9] - res.parameters))))
+            sdiff[name] = max(sdiff[name], float(np.max(np.abs(
+                np.sqrt(np.diag(cov_b) / np.diag(res.covariance)) - 1))))
+    out = {f"{k}_ms": 1e3 * v / repeats for k, v in t.items()}
+    for b in ("straight", "tuned"):
+        for c in ("ours", "home", "core"):
+            out[f"ratio_{c}_vs_{b}"] = t[b] / t[c]
+        out[f"max_param_diff_mm_{b}"] = diff[b]
+        out[f"max_sigma_rel_diff_{b}"] = sdiff[b]
+    return out
 
 
 def bench_monte_carlo(trials: int) -> dict:
@@ -300,15 +317,21 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
     args = ap.parse_args()
     q = args.quick
-    print(f"numpy {np.__version__}, cpus {os.cpu_count()}")
+    print(f"numpy {np.__version__}, cpus {os.cpu_count()}, load average "
+          f"{os.getloadavg()[0]:.2f}")
+    targets: list[tuple[str, float, str, bool]] = []
     single = bench_single(5 if q else 40)
-    print(f"[1] 4x20 calibration: least_squares(lm) + start values + covariance "
-          f"{single['baseline_ms']:.2f} ms; self_calibrate {single['ours_ms']:.3f} ms "
-          f"(x{single['ratio_full']:.1f}); self_calibrate with the home point estimated "
-          f"{single['home_estimated_ms']:.2f} ms (x{single['ratio_home']:.1f}); core LM "
-          f"{single['core_ms']:.3f} ms (x{single['ratio_core']:.1f}); max |diff| "
-          f"{single['max_param_diff_mm']:.1e} mm, sigma rel diff "
-          f"{single['max_sigma_rel_diff']:.1e}")
+    for b, label in (("straight", "straightforward least_squares (defaults: trf)"),
+                     ("tuned", "tuned least_squares (lm, xtol 1e-10)")):
+        print(f"[1] 4x20 calibration, {label} + start values + covariance "
+              f"{single[b + '_ms']:.2f} ms: self_calibrate {single['ours_ms']:.3f} ms "
+              f"(x{single['ratio_ours_vs_' + b]:.1f}), home point estimated "
+              f"{single['home_ms']:.2f} ms (x{single['ratio_home_vs_' + b]:.1f}), solver core "
+              f"{single['core_ms']:.3f} ms (x{single['ratio_core_vs_' + b]:.1f}); max |diff| "
+              f"{single['max_param_diff_mm_' + b]:.1e} mm, sigma rel diff "
+              f"{single['max_sigma_rel_diff_' + b]:.1e}")
+    r1 = single["ratio_ours_vs_straight"]
+    targets.append(("one calibration vs straightforward least_squares", r1, ">= 5x", r1 >= 5))
     mc = bench_monte_carlo(100 if q else 1000)
     print(f"[2] {mc['trials']} MC trials: batched {mc['ours_s']:.4f} s "
           f"(self_calibrate incl. MC {mc['ours_total_s']:.4f} s); fair baseline (loop of "
@@ -317,20 +340,35 @@ def main() -> None:
           f"{mc['strict_baseline_s']:.2f} s (x{mc['ratio_strict']:.0f}); MC/linear sigma "
           f"{np.round(mc['mc_over_linear'], 3).tolist()}; baseline/ours sigma "
           f"{np.round(mc['fair_over_ours_sigma'], 2).tolist()}")
+    r2 = mc["ratio_fair"]
+    targets.append((f"{mc['trials']} Monte Carlo trials vs a loop of calibrations", r2,
+                    ">= 50x", r2 >= 50))
     for m in ((1000,) if q else (5000, 10000)):
         lg = bench_large(m)
         print(f"[3] 8 x {m} targets + covariance: least_squares(jac_sparsity) "
               f"{lg['baseline_s']:.2f} s, ours {lg['ours_s']:.3f} s (x{lg['ratio']:.1f}); "
               f"max |diff| {lg['max_param_diff_mm']:.1e} mm, sigma dev "
               f"{lg['sigma_ratio_max_dev']:.1e}")
+        targets.append((f"8 x {m} targets + covariance vs sparse least_squares",
+                        lg["ratio"], ">= 5x", lg["ratio"] >= 5))
     mem = bench_memory((500, 2000) if q else (2500, 10000))
     sizes = [k for k in mem if isinstance(k, int)]
     print("[4] tracemalloc peak: " + ", ".join(f"m={k}: {mem[k]:.1f} MB" for k in sizes) +
           f"; peak ratio {mem['ratio']:.2f} for size ratio {mem['size_ratio']:.0f}")
+    lin = mem["ratio"] / mem["size_ratio"]
+    targets.append(("memory peak ratio / size ratio", lin, "<= 1.2 (linear)", lin <= 1.2))
     tr = bench_trilateration(100_000 if q else 1_000_000)
     print(f"[5] {tr['points']} points trilaterated: with covariance "
           f"{tr['with_covariance_s']:.2f} s, noise-only {tr['noise_only_s']:.2f} s "
           f"({tr['ok']} ok, rms error {tr['rms_error_mm']:.2e} mm)")
+    if not q:
+        tt = tr["with_covariance_s"]
+        targets.append(("1,000,000 points trilaterated with covariance, s", tt, "< 5 s",
+                        tt < 5))
+    print("targets" + (" (--quick: smaller sizes, indicative only)" if q else "") + ":")
+    for name, fig, want, ok in targets:
+        print(f"  {'met    ' if ok else 'NOT MET'} {name}: {fig:.3g} ({want})")
+    sys.exit(0 if all(ok for *_x, ok in targets) else 1)
 
 
 if __name__ == "__main__":

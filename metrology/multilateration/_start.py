@@ -50,8 +50,12 @@ def ranges(prob: Problem, stations: np.ndarray, home: np.ndarray, y: np.ndarray 
     return rng
 
 
+HOME_CANDIDATES = 7  # rows of home_candidates: the centroid and 6 points around it
+
+
 def home_candidates(stations: np.ndarray) -> np.ndarray:
-    """Start values for the home point when none is given: (..., H, 3)."""
+    """Start values for the home point when none is given: (..., HOME_CANDIDATES, 3), the
+    station centroid first, then +- half the layout's RMS extent along its principal axes."""
     c = stations.mean(axis=-2)
     X = stations - c[..., None, :]
     _u, s, vt = np.linalg.svd(X, full_matrices=False)
@@ -126,20 +130,21 @@ def estimate_home(prob: Problem, stations: np.ndarray, w: np.ndarray
     return fit.theta[ar, best], fit.points[ar, best]
 
 
-def estimate_home_lean(prob: Problem, stations: np.ndarray, w: np.ndarray
-                       ) -> np.ndarray | None:
-    """Home point for one layout (n, 3) with the stations held fixed, from the first
-    candidate of :func:`home_candidates` (the station centroid) only, by the lean solver.
+def estimate_home_lean(prob: Problem, stations: np.ndarray, w: np.ndarray,
+                       start: np.ndarray | None = None) -> np.ndarray | None:
+    """Home point for one layout (n, 3) with the stations held fixed, from ``start`` (3,)
+    (default: the station centroid, the first of :func:`home_candidates`), by the lean
+    solver.
 
     The common case of the service's call (nominal layout, no home point): one small
     solve instead of :func:`estimate_home`'s batch of candidates. Returns the home point
-    (3,), or None if that solve failed (the caller then uses :func:`estimate_home`)."""
+    (3,), or None if that solve failed."""
     n = prob.n
-    c = stations.mean(axis=0)
+    c = stations.mean(axis=0) if start is None else start
     T0 = start_targets(prob, stations, c)
     hp = FastProblem(prob.y, w, n, prob.absolute, _home_cols(n))
     # a start value only: loose tolerances (the cost plateaus within 0.1 %), damped from
-    # the first step (the centroid is far from the home point)
+    # the first step (the candidate is far from the home point)
     fit = fast_lm(hp, pack(stations, c), T0, max_iterations=30, xtol=1e-6, ftol=1e-3,
                   lam0=1e-2)
     H = fit.q[3 * n:]

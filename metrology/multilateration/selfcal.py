@@ -57,10 +57,12 @@ from metrology.multilateration._rejection import (
 )
 from metrology.multilateration._solve import q_of, select, solve
 from metrology.multilateration._start import (
+    HOME_CANDIDATES,
     assess,
     assess_fast,
     estimate_home,
     estimate_home_lean,
+    home_candidates,
     restart_layouts,
     start_targets,
     to_frame,
@@ -305,23 +307,37 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         good = False
         if H0 is None:
             # common case first: the home point from the centroid start (stations fixed)
-            # and the targets trilaterated from it; the batched candidates of
-            # estimate_home only if that start does not lead to a plausible solution
-            H0l = estimate_home_lean(prob, S0, w0)
-            if H0l is not None:
+            # and the targets trilaterated from it; if that start ends in a wrong minimum,
+            # the same from the other home candidates one by one (~1.5 ms each), and the
+            # batched candidates of estimate_home only if none leads to a plausible solution
+            cands = None
+            for kc in range(HOME_CANDIDATES):
+                if kc == 1:
+                    cands = home_candidates(S0)
+                H0l = estimate_home_lean(prob, S0, w0, None if cands is None else cands[kc])
+                if H0l is None:
+                    continue
                 try:
                     fit = fast = fast_lm(fprob, pack(S0, H0l), start_targets(prob, S0, H0l),
                                          max_iterations=opts.max_iterations,
                                          xtol=opts.tolerance, check_start=check_start)
                 except GeometryError:
                     fit = fast = None
-                if fast is not None:
-                    good, info = assess_fast(prob, fast, w0, m, "nominal",
-                                             opts.wrong_minimum_factor)
-                    if not good:
-                        info["start"] = "nominal, home point from the station centroid"
-                        fit = fast = None
-                    attempts.append(info)
+                    if kc == 0:
+                        break  # singular at the nominal layout: the checked route reports it
+                    continue
+                good, info = assess_fast(prob, fast, w0, m, "nominal",
+                                         opts.wrong_minimum_factor)
+                if kc > 0:
+                    info["start"] = (f"nominal, home point from candidate {kc + 1} of "
+                                     f"{HOME_CANDIDATES}")
+                elif not good:
+                    info["start"] = "nominal, home point from the station centroid"
+                if not good:
+                    fit = fast = None
+                attempts.append(info)
+                if good:
+                    break
         if not good:
             if H0 is None:
                 H0b, T0b = estimate_home(prob, S0[None], w0)

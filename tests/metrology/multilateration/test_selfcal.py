@@ -312,3 +312,22 @@ def test_nearly_coplanar_is_ill_conditioned_not_garbage():
     res = self_calibrate(L, SIGMA, nominal=S, home=H)
     # solvable, but with a large uncertainty: honest, not silently precise
     assert res.parameter_sigmas.max() > 0.5
+
+
+@pytest.mark.parametrize("seed", [31, 121])
+def test_home_point_estimated_when_the_centroid_start_is_a_wrong_minimum(seed):
+    """No home point given: in these sessions the home start from the station centroid
+    ends in a wrong minimum (robust s0 in the thousands). The other home candidates are
+    tried with the lean solver before the batched routes, and the result is the solution
+    the calibration has with the home point given."""
+    rng, S, H, _T, L, _ = _session(seed)
+    nom = perturb(S, 200, rng)
+    res = self_calibrate(L, SIGMA, nominal=nom)
+    assert res.converged and res.global_test.passed, res.message
+    first, last = res.attempts[0], res.attempts[-1]
+    assert not first["accepted"] and first["robust_s0"] > 100
+    assert last["accepted"] and "candidate" in last["start"]
+    assert len(res.attempts) <= 7  # no batched multistart was needed
+    given = self_calibrate(L, SIGMA, nominal=nom, home=H)
+    assert np.abs(res.parameters - given.parameters).max() < 1e-5
+    assert _normalised_chi2(res, truth_params(S, H)) < stats.chi2.ppf(0.9999, 9)

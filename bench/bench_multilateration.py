@@ -2,6 +2,7 @@
 
 Run:  .venv/bin/python bench/bench_multilateration.py [--quick]
 
+Exit status 0 when every target of the issue is met, 1 otherwise (a summary is printed).
 Every figure is measured in the same run as its baseline (same data, same start values):
 
 1. one 4-station x 20-target self-calibration (Table 1 setup, starts truth +- 200 mm)
@@ -11,8 +12,9 @@ Every figure is measured in the same run as its baseline (same data, same start 
    "trf", tolerances 1e-8; the issue's reference, "about 4 ms" on this machine) and a
    *tuned* one (method "lm", MINPACK, the fastest of its methods here, xtol 1e-10 as ours,
    ftol 1e-12);
-2. 1000 Monte Carlo trials (GUM S1) batched vs a Python loop of those calibrations (fair:
-   each from the start values; strict: each least_squares started at the solution);
+2. 1000 Monte Carlo trials (GUM S1) batched vs Python loops of those calibrations
+   (straightforward and fair-tuned: each from the start values; strict: each tuned
+   least_squares started at the solution); the target is judged on the fair tuned loop;
 3. 8 stations x 10,000 targets with the full covariance of the system parameters vs
    least_squares with ``jac_sparsity`` (finite differences grouped by sparsity, lsmr) plus
    a sparse LU for the covariance;
@@ -207,6 +209,13 @@ def bench_monte_carlo(trials: int) -> dict:
         b, _cov = _baseline_calibration(Ls, nom, h0, cols, with_covariance=False)
         vals.append(b.x[:9])
     t_fair = time.perf_counter() - t
+    # the same loop with the straightforward (default) least_squares call: the issue's
+    # reference ("about 4.5 s" for 1000 trials); the target is judged on the tuned loop
+    t = time.perf_counter()
+    for _ in range(trials):
+        Ls = L + SIGMA * rngb.standard_normal(L.shape)
+        _baseline_calibration(Ls, nom, h0, cols, with_covariance=False, tuned=False)
+    t_straight = time.perf_counter() - t
     # stricter baseline: least_squares started at the solution (as our batched trials are)
     x_sol = np.concatenate([res0.parameters, res0.targets.ravel()])
     vals2 = []
@@ -219,6 +228,7 @@ def bench_monte_carlo(trials: int) -> dict:
     t_strict = time.perf_counter() - t
     mc = res.monte_carlo
     return {"trials": trials, "fair_baseline_s": t_fair, "strict_baseline_s": t_strict,
+            "straight_baseline_s": t_straight, "ratio_straight": t_straight / t_ours,
             "ours_s": t_ours, "ours_total_s": t_total, "ratio_fair": t_fair / t_ours,
             "ratio_strict": t_strict / t_ours, "mc_over_linear": mc["ratio"],
             "fair_over_ours_sigma": (np.std(vals, axis=0, ddof=1)
@@ -334,14 +344,16 @@ def main() -> None:
     targets.append(("one calibration vs straightforward least_squares", r1, ">= 5x", r1 >= 5))
     mc = bench_monte_carlo(100 if q else 1000)
     print(f"[2] {mc['trials']} MC trials: batched {mc['ours_s']:.4f} s "
-          f"(self_calibrate incl. MC {mc['ours_total_s']:.4f} s); fair baseline (loop of "
-          f"calibrations from the start values) {mc['fair_baseline_s']:.2f} s "
-          f"(x{mc['ratio_fair']:.0f}); strict baseline (loop from the solution) "
+          f"(self_calibrate incl. MC {mc['ours_total_s']:.4f} s); loop of straightforward "
+          f"calibrations {mc['straight_baseline_s']:.2f} s (x{mc['ratio_straight']:.0f}); "
+          f"fair baseline (loop of tuned calibrations from the start values) "
+          f"{mc['fair_baseline_s']:.2f} s (x{mc['ratio_fair']:.0f}); strict baseline (tuned, "
+          f"loop from the solution) "
           f"{mc['strict_baseline_s']:.2f} s (x{mc['ratio_strict']:.0f}); MC/linear sigma "
           f"{np.round(mc['mc_over_linear'], 3).tolist()}; baseline/ours sigma "
           f"{np.round(mc['fair_over_ours_sigma'], 2).tolist()}")
     r2 = mc["ratio_fair"]
-    targets.append((f"{mc['trials']} Monte Carlo trials vs a loop of calibrations", r2,
+    targets.append((f"{mc['trials']} Monte Carlo trials vs a loop of tuned calibrations", r2,
                     ">= 50x", r2 >= 50))
     for m in ((1000,) if q else (5000, 10000)):
         lg = bench_large(m)

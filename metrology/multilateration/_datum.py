@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 
-from metrology._json import jsonable
 from metrology.adjustment.schur import schur_covariance
 from metrology.multilateration._problem import Problem
 from metrology.multilateration._stats import Stats
@@ -52,7 +51,7 @@ def express_in_datum(prob: Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray,
         datum = {"type": "321", "description": desc, "fixed": ["x1", "y1", "z1", "y2", "z2",
                                                                "z3"],
                  "reflected": reflected,
-                 "from_input_frame": {"rotation": R, "translation": t}}
+                 "from_input_frame": {"rotation": R.tolist(), "translation": t.tolist()}}
     else:
         S, H = unpack(q, n)
         if nominal is not None:
@@ -76,4 +75,4 @@ def express_in_datum(prob: Problem, q: np.ndarray, T: np.ndarray, w: np.ndarray,
                                 f"of {ref}",
                  "constraints": "sum dB_i = 0, sum (B_i - c) x dB_i = 0",
                  "reflected": reflected}
-    return InDatum(qo, To, Qss, Qtt_a, pcols, jsonable(datum))
+    return InDatum(qo, To, Qss, Qtt_a, pcols, datum)  # datum: plain JSON-able values

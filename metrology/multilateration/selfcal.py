@@ -117,6 +117,9 @@ class SelfCalOptions:
     max_condition: float = 1e12
 
 
+_DEFAULT_OPTIONS = SelfCalOptions()
+
+
 @dataclass(frozen=True, eq=False)
 class SelfCalResult:
     """Outcome of :func:`self_calibrate` (lengths mm, covariances mm^2).
@@ -268,7 +271,7 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         matrix at the start values.
     ConvergenceError : no start value led to a converged solution.
     """
-    opts = options or SelfCalOptions()
+    opts = options or _DEFAULT_OPTIONS
     if opts.datum not in ("321", "free"):
         raise DataError(f"unknown datum {opts.datum!r} (use '321' or 'free')",
                         field="options.datum")

@@ -3,6 +3,9 @@
 Run:  .venv/bin/python bench/bench_multilateration.py [--quick]
 
 Exit status 0 when every target of the issue is met, 1 otherwise (a summary is printed).
+The targets are judged, as the issue defines them, against the straightforward
+least_squares implementation (each of whose timings reproduces the issue's reference
+figure on this machine); the tuned baselines' ratios are printed beside them.
 Every figure is measured in the same run as its baseline (same data, same start values):
 
 1. one 4-station x 20-target self-calibration (Table 1 setup, starts truth +- 200 mm)
@@ -13,11 +16,12 @@ Every figure is measured in the same run as its baseline (same data, same start 
    *tuned* one (method "lm", MINPACK, the fastest of its methods here, xtol 1e-10 as ours,
    ftol 1e-12);
 2. 1000 Monte Carlo trials (GUM S1) batched vs Python loops of those calibrations
-   (straightforward and fair-tuned: each from the start values; strict: each tuned
-   least_squares started at the solution); the target is judged on the fair tuned loop;
-3. 8 stations x 10,000 targets with the full covariance of the system parameters vs
-   least_squares with ``jac_sparsity`` (finite differences grouped by sparsity, lsmr) plus
-   a sparse LU for the covariance;
+   (straightforward and tuned: each from the start values; strict: each tuned
+   least_squares started at the solution);
+3. 8 stations x 5,000 and 10,000 targets with the full covariance of the system
+   parameters vs least_squares with the analytic sparse (CSR) Jacobian ("trf", lsmr,
+   x_scale "jac"; the issue's reference, "about 0.55 s" for 5,000 targets) plus a sparse LU
+   for the covariance;
 4. memory: tracemalloc peak of a self-calibration at two sizes (should scale ~ m);
 5. 1,000,000 points trilaterated with full covariance (noise + calibration).
 """
@@ -61,7 +65,8 @@ SIGMA = 0.001
 def _baseline_fun(n, m, L, cols, sparse_jac=False):
     """Residual and analytic Jacobian of the same problem for least_squares:
     x = [theta, targets], residuals (computed - observed) / sigma over the present readings.
-    The Jacobian is assembled with vectorised numpy (no Python loop over targets)."""
+    The Jacobian is assembled with vectorised numpy (no Python loop over targets): dense,
+    or with ``sparse_jac`` a CSR matrix (all readings present)."""
     p = len(cols)
     valid = np.isfinite(L)
     ar = np.arange(n)
@@ -93,7 +98,26 @@ def _baseline_fun(n, m, L, cols, sparse_jac=False):
         J = np.concatenate([Jq.reshape(m, n, -1)[:, :, cols], Jt.reshape(m, n, -1)], axis=-1)
         return J[valid] / SIGMA
 
-    return fun, jac
+    if not sparse_jac:
+        return fun, jac
+    assert valid.all()
+    p = len(cols)
+    rows = np.repeat(np.arange(m * n), p + 3)
+    tcol = p + 3 * np.repeat(am, n)[:, None] + np.arange(3)
+    ccol = np.concatenate([np.broadcast_to(np.arange(p), (m * n, p)), tcol], axis=1).ravel()
+
+    def jac_sparse(x):
+        S, H, T = unpack_x(x)
+        dT = T[:, None] - S[None]
+        u = dT / np.linalg.norm(dT, axis=-1)[..., None]
+        u0 = (H - S) / np.linalg.norm(H - S, axis=-1)[:, None]
+        Jq = np.zeros((m, n, n + 1, 3))
+        Jq[:, ar, ar, :] = u0[None] - u
+        Jq[:, :, n, :] = -u0[None]
+        data = np.concatenate([Jq.reshape(m * n, -1)[:, cols], u.reshape(m * n, 3)], axis=1)
+        return sp.csr_matrix((data.ravel() / SIGMA, (rows, ccol)), shape=(m * n, p + 3 * m))
+
+    return fun, jac_sparse
 
 
 def _start(S_true, H_true, L, rng, amount):
@@ -210,7 +234,7 @@ def bench_monte_carlo(trials: int) -> dict:
         vals.append(b.x[:9])
     t_fair = time.perf_counter() - t
     # the same loop with the straightforward (default) least_squares call: the issue's
-    # reference ("about 4.5 s" for 1000 trials); the target is judged on the tuned loop
+    # reference ("about 4.5 s" for 1000 trials)
     t = time.perf_counter()
     for _ in range(trials):
         Ls = L + SIGMA * rngb.standard_normal(L.shape)
@@ -259,16 +283,10 @@ def bench_large(m: int, with_baseline: bool = True) -> dict:
     out = {"m": m, "ours_s": t_ours, "iterations": res.iterations}
     if with_baseline:
         x0 = np.concatenate([pack(S0, H0)[cols], T0.ravel()])
-        fun, _jac = _baseline_fun(n, m, L, cols)
-        rows = np.arange(m * n)
-        js = np.repeat(np.arange(m), n)
-        spar = sp.lil_matrix((m * n, p + 3 * m), dtype=np.int8)
-        spar[:, :p] = 1
-        for c in range(3):
-            spar[rows, p + 3 * js + c] = 1
+        fun, jac = _baseline_fun(n, m, L, cols, sparse_jac=True)
         t = time.perf_counter()
-        base = least_squares(fun, x0, jac_sparsity=spar.tocsr(), method="trf",
-                             tr_solver="lsmr", xtol=1e-10, ftol=1e-10, x_scale="jac")
+        base = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", xtol=1e-10,
+                             ftol=1e-10, x_scale="jac")
         J = sp.csc_matrix(base.jac)
         N = (J.T @ J).tocsc()
         lu = splu(N)
@@ -329,7 +347,7 @@ def main() -> None:
     q = args.quick
     print(f"numpy {np.__version__}, cpus {os.cpu_count()}, load average "
           f"{os.getloadavg()[0]:.2f}")
-    targets: list[tuple[str, float, str, bool]] = []
+    targets: list[tuple[str, float, str, bool, str]] = []
     single = bench_single(5 if q else 40)
     for b, label in (("straight", "straightforward least_squares (defaults: trf)"),
                      ("tuned", "tuned least_squares (lm, xtol 1e-10)")):
@@ -341,7 +359,8 @@ def main() -> None:
               f"{single['max_param_diff_mm_' + b]:.1e} mm, sigma rel diff "
               f"{single['max_sigma_rel_diff_' + b]:.1e}")
     r1 = single["ratio_ours_vs_straight"]
-    targets.append(("one calibration vs straightforward least_squares", r1, ">= 5x", r1 >= 5))
+    targets.append(("one calibration vs straightforward least_squares", r1, ">= 5x", r1 >= 5,
+                    f"vs tuned lm x{single['ratio_ours_vs_tuned']:.1f}"))
     mc = bench_monte_carlo(100 if q else 1000)
     print(f"[2] {mc['trials']} MC trials: batched {mc['ours_s']:.4f} s "
           f"(self_calibrate incl. MC {mc['ours_total_s']:.4f} s); loop of straightforward "
@@ -352,23 +371,25 @@ def main() -> None:
           f"{mc['strict_baseline_s']:.2f} s (x{mc['ratio_strict']:.0f}); MC/linear sigma "
           f"{np.round(mc['mc_over_linear'], 3).tolist()}; baseline/ours sigma "
           f"{np.round(mc['fair_over_ours_sigma'], 2).tolist()}")
-    r2 = mc["ratio_fair"]
-    targets.append((f"{mc['trials']} Monte Carlo trials vs a loop of tuned calibrations", r2,
-                    ">= 50x", r2 >= 50))
+    r2 = mc["ratio_straight"]
+    targets.append((f"{mc['trials']} Monte Carlo trials vs a loop of straightforward "
+                    "calibrations", r2, ">= 50x", r2 >= 50,
+                    f"vs tuned lm loop x{mc['ratio_fair']:.0f}, vs tuned lm from the solution "
+                    f"x{mc['ratio_strict']:.0f}"))
     for m in ((1000,) if q else (5000, 10000)):
         lg = bench_large(m)
-        print(f"[3] 8 x {m} targets + covariance: least_squares(jac_sparsity) "
+        print(f"[3] 8 x {m} targets + covariance: least_squares(sparse analytic jac) "
               f"{lg['baseline_s']:.2f} s, ours {lg['ours_s']:.3f} s (x{lg['ratio']:.1f}); "
               f"max |diff| {lg['max_param_diff_mm']:.1e} mm, sigma dev "
               f"{lg['sigma_ratio_max_dev']:.1e}")
         targets.append((f"8 x {m} targets + covariance vs sparse least_squares",
-                        lg["ratio"], ">= 5x", lg["ratio"] >= 5))
+                        lg["ratio"], ">= 5x", lg["ratio"] >= 5, ""))
     mem = bench_memory((500, 2000) if q else (2500, 10000))
     sizes = [k for k in mem if isinstance(k, int)]
     print("[4] tracemalloc peak: " + ", ".join(f"m={k}: {mem[k]:.1f} MB" for k in sizes) +
           f"; peak ratio {mem['ratio']:.2f} for size ratio {mem['size_ratio']:.0f}")
     lin = mem["ratio"] / mem["size_ratio"]
-    targets.append(("memory peak ratio / size ratio", lin, "<= 1.2 (linear)", lin <= 1.2))
+    targets.append(("memory peak ratio / size ratio", lin, "<= 1.2 (linear)", lin <= 1.2, ""))
     tr = bench_trilateration(100_000 if q else 1_000_000)
     print(f"[5] {tr['points']} points trilaterated: with covariance "
           f"{tr['with_covariance_s']:.2f} s, noise-only {tr['noise_only_s']:.2f} s "
@@ -376,11 +397,12 @@ def main() -> None:
     if not q:
         tt = tr["with_covariance_s"]
         targets.append(("1,000,000 points trilaterated with covariance, s", tt, "< 5 s",
-                        tt < 5))
+                        tt < 5, ""))
     print("targets" + (" (--quick: smaller sizes, indicative only)" if q else "") + ":")
-    for name, fig, want, ok in targets:
-        print(f"  {'met    ' if ok else 'NOT MET'} {name}: {fig:.3g} ({want})")
-    sys.exit(0 if all(ok for *_x, ok in targets) else 1)
+    for name, fig, want, ok, also in targets:
+        print(f"  {'met    ' if ok else 'NOT MET'} {name}: {fig:.3g} ({want})"
+              + (f"; {also}" if also else ""))
+    sys.exit(0 if all(t[3] for t in targets) else 1)
 
 
 if __name__ == "__main__":

@@ -430,72 +430,73 @@ def frozen_newton(y: np.ndarray, w: np.ndarray, n: int, absolute: bool, cols: np
         x <- x + N_ref^-1 J(x)^T W r(x)
 
     with its own exact residuals and gradient but the normal matrix frozen at the reference
-    solution (batched einsums / matmuls with shared matrices, no per-trial factorisation).
-    The fixed point is the trial's own least-squares solution (gradient zero); for the
-    small perturbations of a Monte Carlo the contraction per iteration is ~|dx| / distance
-    (1e-5 here), so 2-3 iterations reach the step tolerance ``xtol * (xtol + max|x|)``.
+    solution (shared matrices, no per-trial factorisation). The fixed point is the trial's
+    own least-squares solution (gradient zero); for the small perturbations of a Monte
+    Carlo the contraction per iteration is ~|dx| / distance (1e-5 here), so 2-3 iterations
+    reach the step tolerance ``xtol * (xtol + max|x|)``.
+
+    Internally the trials are the *last* axis (targets x stations x coordinates x trials):
+    every elementwise operation then runs over long contiguous rows instead of 3-element
+    ones, and the shared matrices multiply all trials in one BLAS call.
     Returns (theta (N, p), targets (N, m, 3), status (N,) 1 converged / 0 not,
     iterations (N,)).
     """
     Nt, m, _K = y.shape
     cols = np.asarray(cols)
-    valid = np.isfinite(y)
-    y0 = np.where(valid, y, 0.0)
-    wv = np.where(valid, w, 0.0)
-    theta = np.broadcast_to(q[cols], (Nt, len(cols))).copy()
-    P = np.broadcast_to(T, (Nt, m, 3)).copy()
-    qf = np.broadcast_to(q, (Nt, q.size)).copy()
+    p = cols.size
+    yT = np.ascontiguousarray(np.moveaxis(y, 0, -1))  # (m, K, N)
+    valid = np.isfinite(yT)
+    y0 = np.where(valid, yT, 0.0)
+    wv = np.where(valid, w[..., None], 0.0)
+    qf = np.repeat(q[:, None], Nt, axis=1)  # (3n + 3, N)
+    P = np.repeat(T[:, :, None], Nt, axis=2)  # (m, 3, N)
     status = np.zeros(Nt, dtype=int)
     iters = np.zeros(Nt, dtype=int)
     size = float(max(np.abs(q[cols]).max(), np.abs(T).max()))
     tol = xtol * (xtol + size)
-    Et = E.reshape(m * 3, -1)
+    Ef = E.reshape(m * 3, p)  # target rows x system columns
     idx = np.arange(Nt)
     for it in range(1, max_iterations + 1):
-        qa, Pa = qf[idx], P[idx]
-        S = qa[:, :3 * n].reshape(-1, n, 3)
-        H = qa[:, 3 * n:]
-        dT = Pa[:, :, None, :] - S[:, None, :, :]
-        d = np.sqrt(np.einsum("Nmni,Nmni->Nmn", dT, dT))
-        u = dT / d[..., None]
-        d0v = H[:, None, :] - S
-        rho0 = np.sqrt(np.einsum("Nni,Nni->Nn", d0v, d0v))
-        u0 = d0v / rho0[..., None]
-        wr = y0[idx]
-        wr = wr - (d - rho0[:, None, :]) if not absolute else wr - np.concatenate(
-            [d - rho0[:, None, :], d], axis=-1)
-        wr *= wv[idx] if wv.ndim == 3 else wv
-        wrel = wr[..., :n]
-        bt = np.einsum("Nmn,Nmni->Nmi", wrel, u)
-        sr = wrel.sum(axis=1)
-        gB = u0 * sr[..., None]
-        gB -= np.einsum("Nmn,Nmni->Nni", wrel, u)
+        full = idx.size == Nt
+        qa = qf if full else qf[:, idx]
+        Pa = P if full else P[:, :, idx]
+        S = qa[:3 * n].reshape(n, 3, -1)
+        H = qa[3 * n:]
+        u = Pa[:, None] - S[None]  # (m, n, 3, Na): station -> target, then unit vectors
+        d = np.sqrt(np.einsum("mnia,mnia->mna", u, u))
+        u /= d[:, :, None]
+        d0v = H[None] - S  # (n, 3, Na)
+        rho0 = np.sqrt(np.einsum("nia,nia->na", d0v, d0v))
+        u0 = d0v / rho0[:, None]
+        computed = d - rho0[None]
         if absolute:
-            wab = wr[..., n:]
-            bt += np.einsum("Nmn,Nmni->Nmi", wab, u)
-            gB -= np.einsum("Nmn,Nmni->Nni", wab, u)
-        gH = -np.einsum("Nn,Nni->Ni", sr, u0)
-        gq = np.concatenate([gB.reshape(-1, 3 * n), gH], axis=1)
-        bs = gq[:, cols]
-        btf = bt.reshape(-1, m * 3)
-        bred = bs - btf @ Et
-        dth = bred @ Qss
-        dP = np.einsum("mij,Nmj->Nmi", Cinv, bt)
-        dP -= (dth @ Et.T).reshape(-1, m, 3)
-        step = np.maximum(np.abs(dth).max(axis=1), np.abs(dP).reshape(len(idx), -1).max(axis=1))
+            computed = np.concatenate([computed, d], axis=1)
+        wr = (y0 if full else y0[:, :, idx]) - computed
+        wr *= wv if full else wv[:, :, idx]
+        wrel = wr[:, :n]
+        # relative and absolute readings of a pair share the unit vector: one product
+        wsum = wrel + wr[:, n:] if absolute else wrel
+        wu = np.multiply(wsum[:, :, None], u, out=u)  # (m, n, 3, Na); overwrites u
+        bt = wu.sum(axis=1)  # (m, 3, Na): targets' gradients
+        sr = wrel.sum(axis=0)  # (n, Na)
+        gB = u0 * sr[:, None] - wu.sum(axis=0)  # (n, 3, Na)
+        gH = -(u0 * sr[:, None]).sum(axis=0)  # (3, Na)
+        gq = np.concatenate([gB.reshape(3 * n, -1), gH])
+        btf = bt.reshape(m * 3, -1)
+        bred = gq[cols] - Ef.T @ btf
+        dth = Qss @ bred  # (p, Na)
+        dP = Cinv @ bt  # (m, 3, Na)
+        dP -= (Ef @ dth).reshape(m, 3, -1)
+        step = np.maximum(np.abs(dth).max(axis=0), np.abs(dP).reshape(m * 3, -1).max(axis=0))
         iters[idx] = it
         done = step <= tol
         status[idx[done]] = 1
-        upd = ~done
+        upd = ~done & np.isfinite(step)
         sel = idx[upd]
-        theta[sel] += dth[upd]
-        P[sel] += dP[upd]
-        qf[sel[:, None], cols[None, :]] = theta[sel]
-        if not np.all(np.isfinite(step)):
-            bad = ~np.isfinite(step)
-            status[idx[bad]] = 0
-            upd &= ~bad
-        idx = idx[upd]
+        qf[cols[:, None], sel[None, :]] += dth[:, upd]
+        P[:, :, sel] += dP[:, :, upd]
+        idx = sel
         if idx.size == 0:
             break
-    return theta, P, status, iters
+    return np.ascontiguousarray(qf[cols].T), np.ascontiguousarray(np.moveaxis(P, -1, 0)), \
+        status, iters

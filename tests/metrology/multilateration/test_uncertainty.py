@@ -3,15 +3,24 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from metrology.adjustment.schur import schur_lm
 from metrology.multilateration import SelfCalOptions, self_calibrate
-from metrology.multilateration.model import Model, free_columns, pack
+from metrology.multilateration._fast import (
+    FastProblem,
+    fast_lm,
+    fast_statistics,
+    frozen_newton,
+)
+from metrology.multilateration.model import Model, frame_321, free_columns, pack
 from metrology.multilateration.simulate import (
     exact_lengths,
     paper_layout,
     perturb,
     random_targets,
+    ring_layout,
+    simulate_lengths,
 )
 
 SIGMA = 0.001
@@ -75,3 +84,38 @@ def test_monte_carlo_free_datum():
                          options=SelfCalOptions(datum="free", monte_carlo_trials=600, seed=1))
     ratio = np.array(res.monte_carlo["ratio"])
     assert np.all(np.abs(ratio - 1) < 0.15), ratio
+
+
+@pytest.mark.parametrize("absolute", [False, True])
+def test_batched_monte_carlo_trials_equal_full_per_trial_solves(absolute):
+    """The Monte Carlo's frozen-normal-matrix iteration (all trials in one batch) ends at
+    each trial's own least-squares solution: the same as a full Levenberg-Marquardt solve of
+    that trial, with absolute distances and with missing readings too."""
+    rng = np.random.default_rng(77)
+    S, H = ring_layout(6), np.array([1500.0, 1500.0, 2000.0])
+    T = random_targets(25, rng)
+    L, A = simulate_lengths(S, H, T, SIGMA, rng, SIGMA if absolute else None)
+    y = np.concatenate([L, A], axis=1) if absolute else L
+    y[3, 1] = np.nan  # missing readings
+    y[10, 4] = np.nan
+    w = np.where(np.isfinite(y), 1.0 / SIGMA ** 2, 0.0)
+    n = 6
+    cols = free_columns(n, "321")
+    R, t = frame_321(S)
+    q0 = pack((S - t) @ R.T, (H - t) @ R.T)
+    T0 = (T - t) @ R.T
+    ref = fast_lm(FastProblem(y, w, n, absolute, cols), q0, T0)
+    assert ref.converged
+    st = fast_statistics(FastProblem(y, w, n, absolute, cols), ref)
+    trials = y[None] + SIGMA * rng.standard_normal((30, *y.shape))
+    theta, P, status, iters = frozen_newton(trials, w, n, absolute, cols, ref.q, ref.T,
+                                            st.Qss, ref.E, ref.Cinv)
+    assert status.all() and iters.max() <= 5
+    for k in range(trials.shape[0]):
+        full = fast_lm(FastProblem(trials[k], w, n, absolute, cols), ref.q, ref.T)
+        assert full.converged
+        assert np.abs(theta[k] - full.q[cols]).max() < 1e-6
+        assert np.abs(P[k] - full.T).max() < 1e-6
+    # the trials really moved: their scatter is of the size of the linearised sigmas
+    spread = theta.std(axis=0, ddof=1) / np.sqrt(np.diag(st.Qss))
+    assert 0.5 < np.median(spread) < 1.5

@@ -146,21 +146,59 @@ class Box(Strict):
         return self
 
 
+def _require_nominals(stations: list[StationIn], field: str) -> None:
+    _unique_ids([s.id for s in stations], field)
+    for k, s in enumerate(stations):
+        if s.nominal is None:
+            raise PydanticCustomError("missing", "{field}[{k}].nominal is required to plan",
+                                      {"field": field, "k": k})
+
+
+LayoutName = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^\S(.*\S)?$")]
+
+
+class PlanLayout(Strict):
+    """An alternative layout, planned with the same targets, noise, datum and working
+    volume as the main one and compared with it side by side."""
+
+    name: LayoutName
+    stations: list[StationIn] = Field(min_length=4, max_length=MAX_STATIONS)
+    home: Vec3 | None = Field(None, description="Planned home point P_0 (default: the "
+                              "targets' centroid), length units.")
+
+    @model_validator(mode="after")
+    def _nominals(self) -> PlanLayout:
+        _require_nominals(self.stations, "stations")
+        return self
+
+
 class MultilaterationPlanData(Strict):
+    layout_name: LayoutName = Field("planned", description="Name of the main layout in the "
+                                    "comparison with the alternatives.")
     stations: list[StationIn] = Field(min_length=1, max_length=MAX_STATIONS)
     targets: list[Vec3] = Field(min_length=1, max_length=MAX_TARGETS)
     sigma: PositiveFinite
+    absolute_sigma: PositiveFinite | None = Field(
+        None, description="Plan ADM absolute distances with this sigma as well (k=1).")
+    home: Vec3 | None = Field(None, description="Planned home point P_0 (default: the "
+                              "targets' centroid), length units.")
     datum: Literal["321", "free"] = "321"
     volume: Box | None = None
     pdop_threshold: PositiveFinite = 1.5275
+    alternatives: list[PlanLayout] = Field(
+        default_factory=list, max_length=16,
+        description="Other layouts to plan with the same targets, noise and volume; the "
+                    "result then holds a side-by-side comparison.")
 
     @model_validator(mode="after")
     def _nominals(self) -> MultilaterationPlanData:
-        _unique_ids([s.id for s in self.stations], "stations")
-        for k, s in enumerate(self.stations):
-            if s.nominal is None:
-                raise PydanticCustomError("missing", "stations[{k}].nominal is required to plan",
-                                          {"k": k})
+        _require_nominals(self.stations, "stations")
+        names = [self.layout_name] + [a.name for a in self.alternatives]
+        for k, name in enumerate(names[1:]):
+            if name in names[:k + 1]:
+                raise PydanticCustomError(
+                    "duplicate", "alternatives[{k}].name {name!r} is already used",
+                    {"k": k, "name": name})
         return self
 
 

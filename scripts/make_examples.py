@@ -138,28 +138,26 @@ def measure(rng: np.random.Generator, calib_version: dict, n_points: int = 400
 
 
 def plan(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
+    """The paper's nominal layout planned beside two alternatives (B4 shallower / deeper)."""
     from metrology.multilateration.simulate import paper_layout, random_targets
     from service.usecases.runners.multilateration import run_plan
 
     S, _ = paper_layout()
     T = random_targets(20, rng)
-    up = {**_meta(NETWORK_ML, "multilateration.plan"),
-          "data": {"stations": [{"id": f"B{i + 1}", "nominal": [float(v) for v in S[i]]}
-                                for i in range(4)],
-                   "targets": [[float(v) for v in t] for t in T], "sigma": 0.001,
-                   "volume": {"min": [0, 0, 500], "max": [3000, 3000, 3500], "step": 300}}}
-    ctx = _ctx("multilateration.plan", up, NETWORK_ML)
-    try:
-        return ctx, run_plan(ctx)
-    except TypeError as exc:  # runner and engine signatures out of step: call the engine
-        print(f"planning: runner failed ({exc}); calling plan_layout directly")
-        from metrology.multilateration import plan_layout
 
-        res = plan_layout(S, T, 0.001, volume=(np.array([0.0, 0, 500]),
-                                                np.array([3000.0, 3000, 3500])))
-        result = {**res.to_dict(), "station_ids": [f"B{i + 1}" for i in range(4)],
-                  "units": {"length": "mm", "angle": "rad"}}
-        return ctx, Outcome(result=result, summary={})
+    def stations(X: np.ndarray, prefix: str = "B") -> list[dict]:
+        return [{"id": f"{prefix}{i + 1}", "nominal": [float(v) for v in X[i]]}
+                for i in range(len(X))]
+
+    alts = [{"name": f"B4 at z = {z:.0f} mm", "stations": stations(paper_layout(z)[0])}
+            for z in (-300.0, -3000.0)]
+    up = {**_meta(NETWORK_ML, "multilateration.plan"),
+          "data": {"layout_name": "paper nominal (z4 = -1224.7 mm)", "stations": stations(S),
+                   "targets": [[float(v) for v in t] for t in T], "sigma": 0.001,
+                   "volume": {"min": [0, 0, 500], "max": [3000, 3000, 3500], "step": 300},
+                   "alternatives": alts}}
+    ctx = _ctx("multilateration.plan", up, NETWORK_ML)
+    return ctx, run_plan(ctx)
 
 
 # --------------------------------------------------------------------------- output

@@ -17,12 +17,18 @@ from metrology.multilateration.measurement import (
     TrilaterationResult,
     trilaterate,
 )
-from metrology.multilateration.planning import PlanningResult, plan_layout
+from metrology.multilateration.planning import (
+    LayoutComparison,
+    PlanningResult,
+    compare_layouts,
+    plan_layout,
+)
 from metrology.multilateration.selfcal import SelfCalOptions, SelfCalResult, self_calibrate
 
 __all__ = [
     "POINT_STATUS",
     "AxisZone",
+    "LayoutComparison",
     "MultilaterationCalibration",
     "PdopGrid",
     "PlanningResult",
@@ -30,6 +36,7 @@ __all__ = [
     "SelfCalResult",
     "TrilaterationResult",
     "Zone",
+    "compare_layouts",
     "optimal_zone",
     "optimal_zone_on_axis",
     "pdop",

@@ -140,3 +140,110 @@ def plan_layout(stations: np.ndarray, targets: np.ndarray, sigma: float | np.nda
     return PlanningResult(tuple(parameter_names(n, datum)), cov.Qss, sig_p,
                           float(np.trace(cov.Qss)), tsig, pdop(T, S), float(cond), int(dof),
                           datum, S, H, T, grid)
+
+
+@dataclass(frozen=True, eq=False)
+class LayoutComparison:
+    """Planned layouts evaluated side by side with the same targets, noise and volume.
+
+    ``plans`` one :class:`PlanningResult` per layout (each in its own datum frame; None
+    for a degenerate layout); ``rows`` per layout the comparable figures (see
+    :func:`compare_layouts`); ``criterion`` the figure the ``ranking`` (names of the
+    layouts that can be self-calibrated, best first) is by.
+    """
+
+    names: tuple[str, ...]
+    plans: tuple[PlanningResult | None, ...]
+    rows: tuple[dict[str, Any], ...]
+    criterion: str
+    ranking: tuple[str, ...]
+    pdop_threshold: float
+
+    @property
+    def best(self) -> str:
+        return self.ranking[0]
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"rows": list(self.rows), "criterion": self.criterion,
+                         "ranking": list(self.ranking), "best": self.best,
+                         "pdop_threshold": self.pdop_threshold})
+
+
+def compare_layouts(layouts: list[np.ndarray], targets: np.ndarray, sigma: float, *,
+                    names: list[str] | None = None, homes: list[np.ndarray | None] | None = None,
+                    datum: str = "321", absolute_sigma: float | None = None,
+                    volume: tuple[np.ndarray, np.ndarray] | None = None,
+                    grid_shape: tuple[int, int, int] | None = (11, 11, 11),
+                    pdop_threshold: float = 1.5275) -> LayoutComparison:
+    """Plan several layouts (each (n_k, 3), mm, one common input frame) for one target plan.
+
+    Every layout gets its :func:`plan_layout` (predicted covariance in its datum) and the
+    figures that compare across layouts, all computed in the *input* frame so that every
+    layout is judged on the same physical points: ``sum_of_variances`` (mm^2, the paper's
+    Table 2 figure), ``max_parameter_sigma`` (mm), ``target_sigma_rms`` / ``_max`` (3-D,
+    sqrt(trace Q_tt), mm), the targets' PDOP (median, max), and over the working volume
+    (``volume``, default the targets' bounding box, ``grid_shape`` samples per axis) the
+    median PDOP and ``zone_fraction``, the share of grid nodes with PDOP <= threshold
+    (NaN for both with ``grid_shape=None``).
+
+    Ranking: by ``sum_of_variances`` when all layouts have the same number of stations
+    (the same parameters), otherwise by ``target_sigma_rms`` (sums of variances over
+    different parameter sets do not compare). A layout that cannot be self-calibrated
+    (coplanar, singular) is kept as a row with ``status`` "degenerate", its ``reason`` and
+    ``message``, and left out of the ranking; GeometryError (field ``layouts``) only if no
+    layout can be. Bad inputs raise DataError naming ``layouts[k]``.
+    """
+    if not layouts:
+        raise DataError("no layouts to compare", field="layouts")
+    names = list(names) if names is not None else [f"layout {k + 1}" for k in
+                                                   range(len(layouts))]
+    if len(names) != len(layouts) or len(set(names)) != len(names):
+        raise DataError("layout names must be unique, one per layout", field="names")
+    homes = list(homes) if homes is not None else [None] * len(layouts)
+    T = np.asarray(targets, float)
+    box = volume if volume is not None else (T.min(axis=0), T.max(axis=0))
+    lo, hi = (np.asarray(v, float) for v in box)
+    plans: list[PlanningResult | None] = []
+    rows: list[dict[str, Any]] = []
+    for k, (S, H) in enumerate(zip(layouts, homes, strict=True)):
+        try:
+            pl = plan_layout(S, T, sigma, datum=datum, home=H, absolute_sigma=absolute_sigma,
+                             volume=volume, grid_shape=grid_shape)
+        except GeometryError as exc:
+            rows.append({"name": names[k], "n_stations": int(np.asarray(S).shape[0]),
+                         "status": "degenerate", "reason": exc.reason,
+                         "message": exc.message})
+            plans.append(None)
+            continue
+        except DataError as exc:
+            exc.field = f"layouts[{k}]" + (f".{exc.field}" if exc.field else "")
+            raise
+        vol = (pdop_grid(np.asarray(S, float), box=(lo, hi), shape=grid_shape).values
+               if grid_shape is not None else np.full(1, np.nan))
+        fin = np.isfinite(vol)
+        tsig = np.sqrt(np.sum(pl.target_sigmas ** 2, axis=1))
+        rows.append({
+            "name": names[k], "n_stations": int(np.asarray(S).shape[0]), "status": "ok",
+            "dof": pl.dof,
+            "sum_of_variances": pl.sum_of_variances,
+            "max_parameter_sigma": float(pl.parameter_sigmas.max()),
+            "target_sigma_rms": float(np.sqrt(np.mean(tsig ** 2))),
+            "target_sigma_max": float(tsig.max()),
+            "target_pdop_median": float(np.median(pl.target_pdop)),
+            "target_pdop_max": float(np.max(pl.target_pdop)),
+            "volume_pdop_median": float(np.median(vol[fin])) if fin.any() else float("nan"),
+            "zone_fraction": float(np.mean(vol <= pdop_threshold)) if fin.any() else
+            float("nan"),
+            "condition_number": pl.condition_number,
+        })
+        plans.append(pl)
+    good = [k for k, r in enumerate(rows) if r["status"] == "ok"]
+    if not good:
+        raise GeometryError("none of the layouts can be self-calibrated: " + "; ".join(
+            f"{r['name']}: {r['message']}" for r in rows), field="layouts",
+            reason="degenerate_layouts")
+    same_n = len({rows[k]["n_stations"] for k in good}) == 1
+    criterion = "sum_of_variances" if same_n else "target_sigma_rms"
+    order = sorted(good, key=lambda k: rows[k][criterion])
+    return LayoutComparison(tuple(names), tuple(plans), tuple(rows), criterion,
+                            tuple(names[k] for k in order), float(pdop_threshold))

@@ -4,6 +4,7 @@ calibrate -> review -> activate -> measure with the active version, for both fam
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy import stats
 
 from service.usecases.jobs import execute_job
@@ -145,6 +146,86 @@ def test_layout_planning_job_compares_layouts(client, network):
     assert flat["sum_of_variances"] > 5 * nominal["sum_of_variances"]
     assert nominal["pdop_map"] is not None and nominal["pdop_threshold"] == 1.5275
     assert client.get(f"/v1/networks/{network}/versions").json()["items"] == []  # no version
+
+
+def _plan_body(network: str, stations, targets, **extra) -> dict:
+    return {"network_id": network, "kind": "multilateration.plan",
+            "measured_at": "2026-12-01T08:00:00Z", "operator": "planner",
+            "data": {"stations": [{"id": f"B{i + 1}", "nominal": list(map(float, p))}
+                                  for i, p in enumerate(stations)],
+                     "targets": targets, "sigma": 0.001,
+                     "volume": {"min": [0, 0, 500], "max": [3000, 3000, 3500], "step": 500},
+                     **extra}}
+
+
+def test_plan_with_alternatives_compares_them_in_one_job(client, network):
+    """One plan session, three layouts: the result ranks them (nominal z4 first, Table 2),
+    each alternative has its own full plan, and the report shows the side-by-side table."""
+    from tests.support.sessions import NOMINAL_STATIONS
+
+    rng = np.random.default_rng(5)
+    targets = (np.array([0, 0, 500.0]) + 3000 * rng.random((20, 3))).tolist()
+    shallow, deep = NOMINAL_STATIONS.copy(), NOMINAL_STATIONS.copy()
+    shallow[3, 2], deep[3, 2] = -200.0, -4000.0
+
+    def alt(name, S):
+        return {"name": name, "stations": [{"id": f"S{i + 1}", "nominal": list(map(float, p))}
+                                           for i, p in enumerate(S)]}
+
+    body = _plan_body(network, shallow, targets, layout_name="z4 -200",
+                      alternatives=[alt("nominal", NOMINAL_STATIONS), alt("z4 -4000", deep)])
+    job = _run(client, body)
+    assert job["status"] == "succeeded", job
+    res = client.get(f"/v1/jobs/{job['id']}/result").json()["result"]
+    cmp = res["comparison"]
+    assert cmp["criterion"] == "sum_of_variances" and cmp["ranking"][0] == "nominal"
+    rows = {r["name"]: r for r in cmp["rows"]}
+    assert rows["z4 -200"]["sum_of_variances"] == pytest.approx(res["sum_of_variances"])
+    assert rows["z4 -200"]["sum_of_variances"] > 1.5 * rows["nominal"]["sum_of_variances"]
+    assert [a["name"] for a in res["alternatives"]] == ["nominal", "z4 -4000"]
+    assert res["alternatives"][0]["sum_of_variances"] == pytest.approx(
+        rows["nominal"]["sum_of_variances"])
+    assert res["alternatives"][0]["station_ids"] == ["S1", "S2", "S3", "S4"]
+    rep = client.get(f"/v1/jobs/{job['id']}/report.json").json()
+    table = next(t for t in rep["tables"] if t["id"] == "layout_comparison")
+    assert [r["name"] for r in table["rows"]] == cmp["ranking"]
+    assert rep["summary"]["best_layout"] == "nominal"
+    html = client.get(f"/v1/jobs/{job['id']}/report.html").text
+    assert "Layouts side by side" in html and "z4 -4000" in html
+
+
+def test_plan_alternatives_are_validated_and_a_degenerate_one_is_reported(client, network):
+    from tests.support.sessions import NOMINAL_STATIONS
+
+    rng = np.random.default_rng(6)
+    targets = (np.array([0, 0, 500.0]) + 3000 * rng.random((20, 3))).tolist()
+    three = [{"name": "three", "stations": [{"id": f"S{i}", "nominal": [i * 100.0, 0, 0]}
+                                            for i in range(3)]}]
+    r = client.post("/v1/sessions", json=_plan_body(network, NOMINAL_STATIONS, targets,
+                                                    alternatives=three))
+    assert r.status_code == 422
+    assert r.json()["errors"][0]["field"].startswith("data.alternatives[0].stations")
+    dup = [{"name": "planned", "stations": [{"id": f"S{i}", "nominal": list(map(float, p))}
+                                            for i, p in enumerate(NOMINAL_STATIONS)]}]
+    r = client.post("/v1/sessions", json=_plan_body(network, NOMINAL_STATIONS, targets,
+                                                    alternatives=dup))
+    assert r.status_code == 422 and "already used" in r.text
+    flat = NOMINAL_STATIONS.copy()
+    flat[3, 2] = 0.0  # coplanar: cannot be self-calibrated
+    ok = [{"name": "flat", "stations": [{"id": f"S{i}", "nominal": list(map(float, p))}
+                                         for i, p in enumerate(flat)]}]
+    job = _run(client, _plan_body(network, NOMINAL_STATIONS, targets, alternatives=ok))
+    assert job["status"] == "succeeded", job
+    res = client.get(f"/v1/jobs/{job['id']}/result").json()["result"]
+    row = next(r for r in res["comparison"]["rows"] if r["name"] == "flat")
+    assert row["status"] == "degenerate" and row["reason"] == "ill_conditioned"
+    assert res["alternatives"][0]["status"] == "degenerate"
+    assert "singular" in res["alternatives"][0]["message"]
+    assert res["comparison"]["ranking"] == ["planned"]
+    rep = client.get(f"/v1/jobs/{job['id']}/report.json").json()
+    table = next(t for t in rep["tables"] if t["id"] == "layout_comparison")
+    assert [r["name"] for r in table["rows"]] == ["planned", "flat"]
+    assert table["rows"][1]["status"] == "degenerate: ill_conditioned"
 
 
 def test_calibration_history_replays_from_the_verbatim_sessions(client, network):

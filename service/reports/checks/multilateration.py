@@ -229,7 +229,59 @@ def plan_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mapping[
                "sum_of_variances": num(result.get("sum_of_variances")),
                "zone_fraction": num(zone.get("fraction")),
                "pdop_threshold": num(zone.get("threshold"))}
+    comparison = result.get("comparison")
+    if comparison:
+        tables.append(layout_comparison_table(comparison))
+        summary["best_layout"] = comparison.get("best")
+        notes.append(f"{len(comparison.get('rows') or [])} layouts planned side by side; "
+                     f"ranked by {comparison.get('criterion')}: best "
+                     f"{comparison.get('best')!r}. The checks above are of the main layout "
+                     f"{result.get('layout_name', 'planned')!r}.")
+        for r in comparison.get("rows") or []:
+            if r.get("status", "ok") != "ok":
+                notes.append(f"layout {r.get('name')!r} cannot be self-calibrated "
+                             f"({r.get('reason')}): {r.get('message')}")
     return checks, tables, summary, notes
+
+
+_COMPARISON_COLUMNS = [
+    ("name", "Layout", None), ("status", "Status", None), ("n_stations", "Stations", None),
+    ("sum_of_variances", "Σσ² (system)", "mm²"), ("max_parameter_sigma", "max σ", "mm"),
+    ("target_sigma_rms", "target σ₃D RMS", "mm"), ("target_sigma_max", "target σ₃D max", "mm"),
+    ("target_pdop_max", "target PDOP max", None),
+    ("volume_pdop_median", "volume PDOP median", None),
+    ("zone_percent", "volume in zone", "%"), ("condition_number", "cond", None)]
+
+
+def _comparison_cell(row: Mapping[str, Any], key: str) -> Any:
+    if key == "name":
+        return row.get("name")
+    if key == "status":
+        st = row.get("status", "ok")
+        return st if st == "ok" else f"{st}: {row.get('reason')}"
+    if key == "zone_percent":
+        f = num(row.get("zone_fraction"))
+        return None if f is None else 100.0 * f
+    return num(row.get(key))
+
+
+def layout_comparison_table(comparison: Mapping[str, Any]) -> dict[str, Any]:
+    """The side-by-side table of a plan with alternatives (ranked rows first, then the
+    layouts that cannot be self-calibrated)."""
+    rows = list(comparison.get("rows") or [])
+    rank = {name: k for k, name in enumerate(comparison.get("ranking") or [])}
+    rows.sort(key=lambda r: rank.get(r.get("name"), len(rank)))
+    return {"id": "layout_comparison",
+            "title": "Layouts side by side (same targets, noise and working volume)",
+            "columns": [{"key": k, "label": lab, **({"unit": u} if u else {})}
+                        for k, lab, u in _COMPARISON_COLUMNS],
+            "rows": [{k: _comparison_cell(r, k) for k, _l, _u in _COMPARISON_COLUMNS}
+                     for r in rows],
+            "total_rows": len(rows),
+            "note": f"best first, ranked by {comparison.get('criterion')}; 'volume in zone' = "
+                    f"share of the working-volume grid with PDOP <= "
+                    f"{fmt(num(comparison.get('pdop_threshold')))}, every layout on the same "
+                    "grid points"}
 
 
 def _zone_from_grid(grid: Mapping[str, Any] | None, threshold: float | None

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from metrology import multilateration as ml
-from metrology.errors import ConvergenceError, DataError
+from metrology.errors import ConvergenceError, DataError, MetrologyError
 from service.registry.versions import NewCalibration
 from service.usecases.compute import JobContext, Outcome
 from service.usecases.runners.common import readings, reference_checks, wire_fields
@@ -107,13 +107,52 @@ def run_plan(ctx: JobContext) -> Outcome:
         lo, hi = np.array(d.volume.min) * k, np.array(d.volume.max) * k
         volume = (lo, hi)
         shape = tuple(int(n) for n in np.floor((hi - lo) / (d.volume.step * k)) + 1)
-    res = ml.plan_layout(stations, targets, d.sigma * k, datum=d.datum, volume=volume,
-                         grid_shape=shape)
+    home = np.array(d.home, float) * k if d.home is not None else None
+    abs_sigma = d.absolute_sigma * k if d.absolute_sigma is not None else None
+    # the main layout first: if it cannot be planned the job fails naming data.stations
+    res = ml.plan_layout(stations, targets, d.sigma * k, datum=d.datum, home=home,
+                         absolute_sigma=abs_sigma, volume=volume, grid_shape=shape)
     result = {**res.to_dict(), "station_ids": [s.id for s in d.stations], "units": UNITS,
-              "pdop_threshold": d.pdop_threshold}
+              "pdop_threshold": d.pdop_threshold, "layout_name": d.layout_name}
     summary = {"sum_of_variances": result.get("sum_of_variances"),
                "max_parameter_sigma": max(result.get("parameter_sigmas") or [0.0])}
+    if d.alternatives:
+        cmp = _compare(d, k, stations, home, targets, abs_sigma, volume, shape)
+        result["alternatives"] = [
+            {"name": a.name, "station_ids": [s.id for s in a.stations],
+             **({"status": "ok", **pl.to_dict()} if pl is not None else
+                {key: row[key] for key in ("status", "reason", "message")})}
+            for a, pl, row in zip(d.alternatives, cmp.plans[1:], cmp.rows[1:], strict=True)]
+        result["comparison"] = cmp.to_dict()
+        summary["best_layout"] = cmp.best
     return Outcome(result=result, summary=summary)
+
+
+def _compare(d, k: float, stations: np.ndarray, home: np.ndarray | None,
+             targets: np.ndarray, abs_sigma: float | None, volume, shape
+             ) -> ml.LayoutComparison:
+    """The main layout and the upload's alternatives side by side (a degenerate
+    alternative is a row of the comparison); an input error names the upload's field."""
+    lays = [stations] + [np.array([s.nominal for s in a.stations], float) * k
+                         for a in d.alternatives]
+    homes = [home] + [np.array(a.home, float) * k if a.home is not None else None
+                      for a in d.alternatives]
+    try:
+        return ml.compare_layouts(lays, targets, d.sigma * k,
+                                  names=[d.layout_name] + [a.name for a in d.alternatives],
+                                  homes=homes, datum=d.datum, absolute_sigma=abs_sigma,
+                                  volume=volume, grid_shape=shape,
+                                  pdop_threshold=d.pdop_threshold)
+    except MetrologyError as exc:
+        head, _, rest = (exc.field or "").partition("].")
+        if head.startswith("layouts["):
+            j = int(head[len("layouts["):])
+            if rest in ("", "stations"):  # the layout itself
+                exc.field = ("data.stations[].nominal" if j == 0 else
+                             f"data.alternatives[{j - 1}].stations[].nominal")
+            else:  # a shared input (targets, datum)
+                exc.field = f"data.{rest}"
+        raise
 
 
 RUNNERS = {"multilateration.selfcal": run_selfcal, "multilateration.measure": run_measure,

@@ -5,9 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from metrology.errors import GeometryError
-from metrology.multilateration import plan_layout
-from metrology.multilateration.simulate import PAPER_Z4, paper_layout, random_targets
+from metrology.errors import DataError, GeometryError
+from metrology.multilateration import compare_layouts, plan_layout
+from metrology.multilateration.simulate import (
+    PAPER_Z4,
+    paper_layout,
+    random_targets,
+    ring_layout,
+)
 
 SIGMA = 0.001
 Z4 = [-4000, -3000, -2000, PAPER_Z4, -500, -200, -100, -50, 50, 100, 200, 500]
@@ -62,3 +67,75 @@ def test_coplanar_plan_raises():
     S, H = paper_layout(0.0)
     with pytest.raises(GeometryError, match="singular"):
         plan_layout(S, random_targets(20, rng), SIGMA, home=H, grid_shape=None)
+
+
+def test_compare_layouts_side_by_side():
+    """Three layouts of Table 2 for one target plan: ranked as the paper's sweep says
+    (nominal z4 first), each row's variance sum equals the layout's own plan, and every
+    comparable figure is the same when the whole set-up is moved rigidly (all layouts are
+    judged on the same physical points)."""
+    rng = np.random.default_rng(11)
+    T = random_targets(20, rng)
+    lays = [paper_layout(z)[0] for z in (-200.0, PAPER_Z4, -4000.0)]
+    H = paper_layout()[1]
+    box = (np.array([0.0, 0.0, 500.0]), np.array([3000.0, 3000.0, 3500.0]))
+    cmp = compare_layouts(lays, T, SIGMA, names=["flat", "nominal", "deep"], homes=[H] * 3,
+                          volume=box, grid_shape=(7, 7, 7))
+    assert cmp.criterion == "sum_of_variances" and cmp.best == "nominal"
+    for row, S in zip(cmp.rows, lays, strict=True):
+        own = plan_layout(S, T, SIGMA, home=H, grid_shape=None)
+        assert row["sum_of_variances"] == pytest.approx(own.sum_of_variances, rel=1e-12)
+        assert 0.0 <= row["zone_fraction"] <= 1.0 and row["target_pdop_max"] >= 1.0
+    by = {r["name"]: r for r in cmp.rows}
+    assert by["flat"]["sum_of_variances"] > 1.5 * by["nominal"]["sum_of_variances"]
+    # rigid motion of layouts, home, targets and volume (a quarter turn about z and a
+    # shift, so the box stays axis-aligned and its grid maps onto itself): the same figures
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    t = np.array([250.0, -100.0, 30.0])
+
+    def move(X):
+        return X @ R.T + t
+
+    c = np.array([move(box[0]), move(box[1])])
+    moved = compare_layouts([move(S) for S in lays], move(T), SIGMA,
+                            names=["flat", "nominal", "deep"], homes=[move(H)] * 3,
+                            volume=(c.min(axis=0), c.max(axis=0)), grid_shape=(7, 7, 7))
+    assert moved.ranking == cmp.ranking
+    for a, b in zip(cmp.rows, moved.rows, strict=True):
+        for key in ("sum_of_variances", "target_sigma_rms", "zone_fraction",
+                    "volume_pdop_median", "target_pdop_max"):
+            assert a[key] == pytest.approx(b[key], rel=1e-9), key
+
+
+def test_compare_layouts_with_different_station_counts_ranks_by_target_sigma():
+    rng = np.random.default_rng(12)
+    T = random_targets(30, rng)
+    S4, H = paper_layout()
+    S6 = ring_layout(6)
+    cmp = compare_layouts([S4, S6], T, SIGMA, names=["four", "six"], homes=[H, H],
+                          grid_shape=(5, 5, 5))
+    assert cmp.criterion == "target_sigma_rms"
+    rms = {r["name"]: r["target_sigma_rms"] for r in cmp.rows}
+    assert list(cmp.ranking) == sorted(rms, key=rms.get)
+    d = cmp.to_dict()
+    assert d["best"] == cmp.ranking[0] and len(d["rows"]) == 2
+
+
+def test_compare_layouts_reports_a_degenerate_layout_and_ranks_the_others():
+    rng = np.random.default_rng(13)
+    T = random_targets(20, rng)
+    S, H = paper_layout()
+    cmp = compare_layouts([S, paper_layout(0.0)[0]], T, SIGMA, names=["ok", "flat"],
+                          homes=[H, H], grid_shape=None)
+    flat = cmp.rows[1]
+    assert flat["status"] == "degenerate" and flat["reason"] == "ill_conditioned"
+    assert "singular" in flat["message"] and cmp.plans[1] is None
+    assert cmp.ranking == ("ok",)
+    with pytest.raises(GeometryError) as err:
+        compare_layouts([paper_layout(0.0)[0]], T, SIGMA, homes=[H], grid_shape=None)
+    assert err.value.field == "layouts"
+    with pytest.raises(DataError) as err:
+        compare_layouts([S, S], T[:, :2], SIGMA, grid_shape=None)
+    assert err.value.field == "layouts[0].targets"
+    with pytest.raises(DataError, match="unique"):
+        compare_layouts([S, S], T, SIGMA, names=["a", "a"], grid_shape=None)

@@ -169,6 +169,8 @@ def job_figures(kind: str, result: Mapping[str, Any], report: Mapping[str, Any],
                              lambda: P.plot_geometry(pd, limit=tol["max_pdop"],
                                                      point_label="target",
                                                      title="PDOP at the targets"), notes))
+        if kind == "multilateration.plan" and result.get("comparison"):
+            figs.append(_layout_comparison_fig(result, notes))
         if result.get("convergence"):
             figs.append(_fig("convergence", "Convergence",
                              "Levenberg–Marquardt cost and step size per iteration.",
@@ -181,6 +183,34 @@ def job_figures(kind: str, result: Mapping[str, Any], report: Mapping[str, Any],
         figs += _wmps_measure_figs(result, context, tol, notes)
     figs += _reference_fig(result, tol, notes)
     return [f for f in figs if f is not None], notes
+
+
+def _layout_comparison_fig(result: Mapping[str, Any], notes: list[str]) -> Figure | None:
+    """The plan's layouts side by side (the layouts that can be self-calibrated)."""
+    from service.reports import plots as P
+
+    plans = {result.get("layout_name", "planned"): result}
+    plans.update({a.get("name"): a for a in result.get("alternatives") or []})
+    rows = [r for r in result["comparison"].get("rows") or [] if r.get("status", "ok") == "ok"]
+    if not rows:
+        return None
+    names = [r["name"] for r in rows]
+    pn = [list(plans.get(n, {}).get("parameter_names") or []) for n in names]
+    same = all(p == pn[0] and p for p in pn)
+    sig = np.array([C.sigmas_from(plans[n]) for n in names], float) if same else None
+
+    def col(key: str, scale: float = 1.0) -> np.ndarray:
+        return np.array([np.nan if C.num(r.get(key)) is None else scale * C.num(r.get(key))
+                         for r in rows], float)
+
+    return _fig("layout_comparison", "Layouts side by side",
+                "Left: predicted σ of every system parameter per layout (µm, datum frame of "
+                "each layout); right: the targets' predicted 3-D σ (bar RMS, tick max, µm) "
+                "and the share of the working volume in the optimal zone.",
+                lambda: P.plot_layout_comparison(names, pn[0] if same else None, sig,
+                                                 col("target_sigma_rms"),
+                                                 col("target_sigma_max"),
+                                                 col("zone_fraction", 100.0)), notes)
 
 
 def _reference_fig(result: Mapping[str, Any], tol: Mapping[str, Any], notes: list[str]

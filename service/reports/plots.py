@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import math
 import re
+import textwrap
 from collections.abc import Sequence
 from html import escape
 
@@ -333,6 +334,52 @@ def plot_geometry(values: np.ndarray, *, limit: float | None, label: str = "PDOP
         ax.legend(loc="upper right")
     ax.set_title(title)
     return to_svg(fig, "geometry", title)
+
+
+# --------------------------------------------------------------------------- layouts
+@_rc
+def plot_layout_comparison(layouts: Sequence[str], param_names: Sequence[str] | None,
+                           param_sigmas: np.ndarray | None, target_rms: np.ndarray,
+                           target_max: np.ndarray, zone_percent: np.ndarray,
+                           title: str = "Layouts side by side") -> str:
+    """Planned layouts side by side: left, the predicted sigma of each system parameter per
+    layout (grouped bars, µm; only when the layouts share their parameters); right, the
+    targets' predicted 3-D sigma (RMS bar, max tick, µm) with the share of the working
+    volume in the optimal zone annotated."""
+    k = len(layouts)
+    both = param_sigmas is not None and param_names is not None
+    fig, axes = new_figure(3.2, 2 if both else 1)
+    colors = matplotlib.colormaps["tab10"](np.arange(k) % 10)
+    if both:
+        ax = axes[0]
+        p = len(param_names)
+        x = np.arange(p)
+        wbar = 0.8 / k
+        for j in range(k):
+            ax.bar(x - 0.4 + wbar * (j + 0.5), param_sigmas[j] * 1e3, width=wbar,
+                   color=colors[j], label=layouts[j])
+        ax.set_xticks(x, list(param_names), rotation=0 if p <= 14 else 90)
+        ax.set_xlabel("parameter")
+        ax.set_ylabel("predicted σ / µm")
+        ax.set_title("System parameters")
+        ax.legend(loc="upper left", fontsize=6.5)
+        ax.margins(y=0.2)
+    ax = axes[-1]
+    x = np.arange(k)
+    ax.bar(x, target_rms * 1e3, color=colors, label="RMS")
+    ax.plot(x, target_max * 1e3, "k_", ms=18, mew=1.5, label="max")
+    for j in range(k):
+        if np.isfinite(zone_percent[j]):
+            ax.annotate(f"zone {zone_percent[j]:.3g} %", (x[j], target_max[j] * 1e3),
+                        textcoords="offset points", xytext=(0, 4), ha="center", fontsize=6.5)
+    ax.set_xticks(x, [textwrap.fill(str(n), 16) for n in layouts], fontsize=6.5,
+                  rotation=0 if k <= 4 else 30, ha="center" if k <= 4 else "right")
+    ax.set_ylabel("target σ₃D / µm")
+    ax.set_title("Targets (3-D)")
+    ax.legend(loc="lower right", fontsize=6.5)
+    ax.margins(y=0.2)
+    fig.suptitle(title)
+    return to_svg(fig, "layout_comparison", title)
 
 
 # --------------------------------------------------------------------------- convergence

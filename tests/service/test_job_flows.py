@@ -192,6 +192,8 @@ def test_plan_with_alternatives_compares_them_in_one_job(client, network):
     assert rep["summary"]["best_layout"] == "nominal"
     html = client.get(f"/v1/jobs/{job['id']}/report.html").text
     assert "Layouts side by side" in html and "z4 -4000" in html
+    assert 'id="plot-layout_comparison"' in html
+    assert not any("could not be drawn" in n for n in rep["notes"]), rep["notes"]
 
 
 def test_plan_alternatives_are_validated_and_a_degenerate_one_is_reported(client, network):

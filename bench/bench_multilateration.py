@@ -34,23 +34,29 @@ import sys
 import time
 import tracemalloc
 
-import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import least_squares
-from scipy.sparse.linalg import splu
+# as the service's workers run (service/__init__.py: one BLAS thread per process unless
+# LVMCAL_BLAS_THREADS / OPENBLAS_NUM_THREADS say otherwise); set before numpy loads its BLAS.
+# The baselines run under the same setting.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, os.environ.get("LVMCAL_BLAS_THREADS", "1"))
+
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+from scipy.optimize import least_squares  # noqa: E402
+from scipy.sparse.linalg import splu  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from metrology.multilateration import SelfCalOptions, self_calibrate, trilaterate
-from metrology.multilateration._fast import FastProblem, fast_lm
-from metrology.multilateration.model import (
+from metrology.multilateration import SelfCalOptions, self_calibrate, trilaterate  # noqa: E402
+from metrology.multilateration._fast import FastProblem, fast_lm  # noqa: E402
+from metrology.multilateration.model import (  # noqa: E402
     frame_321,
     free_columns,
     linear_trilateration,
     pack,
     unpack,
 )
-from metrology.multilateration.simulate import (
+from metrology.multilateration.simulate import (  # noqa: E402
     exact_lengths,
     paper_layout,
     perturb,
@@ -346,7 +352,7 @@ def main() -> None:
     args = ap.parse_args()
     q = args.quick
     print(f"numpy {np.__version__}, cpus {os.cpu_count()}, load average "
-          f"{os.getloadavg()[0]:.2f}")
+          f"{os.getloadavg()[0]:.2f}, OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
     targets: list[tuple[str, float, str, bool, str]] = []
     single = bench_single(5 if q else 40)
     for b, label in (("straight", "straightforward least_squares (defaults: trf)"),

@@ -40,6 +40,10 @@ class Settings(BaseSettings):
     reports_pdf: bool = Field(
         True, description="Render the PDF of QA reports (HTML and JSON are always rendered)."
     )
+    blas_threads: int = Field(
+        1, ge=1, description="BLAS threads per process. Applied from the environment when the "
+        "service package is first imported (before numpy loads), so it is read from "
+        "LVMCAL_BLAS_THREADS only; shown here for documentation.")
     failpoint_sleep_before_store_s: float = Field(
         0.0, description="Fault injection for tests: sleep after solving, before storing."
     )

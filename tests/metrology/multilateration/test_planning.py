@@ -9,6 +9,7 @@ from metrology.errors import DataError, GeometryError
 from metrology.multilateration import compare_layouts, plan_layout
 from metrology.multilateration.simulate import (
     PAPER_Z4,
+    exact_lengths,
     paper_layout,
     random_targets,
     ring_layout,
@@ -139,3 +140,35 @@ def test_compare_layouts_reports_a_degenerate_layout_and_ranks_the_others():
     assert err.value.field == "layouts[0].targets"
     with pytest.raises(DataError, match="unique"):
         compare_layouts([S, S], T, SIGMA, names=["a", "a"], grid_shape=None)
+
+
+def test_planned_sigmas_match_the_scatter_of_simulated_calibrations():
+    """A plan is a promise: the predicted sigmas of a 6-station layout with ADM distances
+    (no data) equal the scatter of 1000 simulated self-calibrations of that plan, for the
+    system parameters and for the targets."""
+    from metrology.adjustment.schur import schur_lm
+    from metrology.multilateration.model import Model, frame_321, free_columns, pack
+
+    rng = np.random.default_rng(31)
+    S0, H0 = ring_layout(6), np.array([1500.0, 1500.0, 2000.0])
+    T0 = random_targets(15, rng)
+    R, t = frame_321(S0)
+    S, H, T = ((X - t) @ R.T for X in (S0, H0, T0))  # the plan's own datum frame
+    sig_abs = 0.002
+    pl = plan_layout(S0, T0, SIGMA, home=H0, absolute_sigma=sig_abs, grid_shape=None)
+    rel, absd = exact_lengths(S, H, T)
+    N = 1000
+    y = np.concatenate([rel, absd], axis=1)
+    noise = np.concatenate([np.full(6, SIGMA), np.full(6, sig_abs)])
+    ys = y + noise * rng.standard_normal((N, *y.shape))
+    cols = free_columns(6, "321")
+    truth = pack(S, H)[cols]
+    w = np.broadcast_to(1.0 / noise ** 2, y.shape)
+    fit = schur_lm(Model(ys, 6, True, np.zeros(21), cols), np.broadcast_to(truth, (N, 15)),
+                   np.broadcast_to(T, (N, 15, 3)), w)
+    assert np.all(fit.status > 0)
+    ratio = (fit.theta - truth).std(axis=0, ddof=1) / pl.parameter_sigmas
+    assert np.all(np.abs(ratio - 1) < 0.12), ratio  # sampling error of a std: ~2.2 %
+    tratio = (fit.points - T).std(axis=0, ddof=1) / pl.target_sigmas
+    assert np.all(np.abs(tratio - 1) < 0.15), tratio
+    assert np.allclose(pl.stations, S) and np.allclose(pl.targets, T)

@@ -334,3 +334,13 @@ def test_replay_and_audit_verify_commands(client, network, env):
     r = subprocess.run([sys.executable, "-m", "service.cli", "replay", "no-such-network"],
                        env=run_env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 1  # nothing to reproduce is not a success
+
+
+def test_published_plan_example_runs(client, network):
+    """The OpenAPI example of a plan upload is a session that plans successfully."""
+    from service.api.routes.jobs import PLAN_EXAMPLE
+
+    job = _run(client, {**PLAN_EXAMPLE, "network_id": network})
+    assert job["status"] == "succeeded", job
+    res = client.get(f"/v1/jobs/{job['id']}/result").json()["result"]
+    assert {r["name"] for r in res["comparison"]["rows"]} == {"as drawn", "B4 lower"}

@@ -141,8 +141,16 @@ def test_health(client):
 def test_openapi_publishes_upload_schema_and_examples(client):
     spec = client.get("/openapi.json").json()
     assert "SessionUpload" in spec["components"]["schemas"]
-    assert "example" in spec["paths"]["/v1/sessions"]["post"]["requestBody"]["content"][
-        "application/json"]
+    examples = spec["paths"]["/v1/sessions"]["post"]["requestBody"]["content"][
+        "application/json"]["examples"]
+    assert set(examples) == {"selfcal", "plan"}
+    # every published example is a valid upload
+    from pydantic import TypeAdapter
+
+    from schemas.sessions import SessionUpload
+
+    for ex in examples.values():
+        TypeAdapter(SessionUpload).validate_python(ex["value"])
 
 
 def test_tolerances_are_configurable_by_a_reviewer_and_audited(client, network):

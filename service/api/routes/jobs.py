@@ -29,6 +29,31 @@ UPLOAD_EXAMPLE = {
     "data": {"stations": [{"id": "B1"}, {"id": "B2"}, {"id": "B3"}, {"id": "B4"}],
              "lengths": [[12.5, -3.1, 40.2, 8.8], [None, 1.0, 2.0, 3.0]], "sigma": 0.001},
 }
+_PAPER_STATIONS = [[0.0, 0.0, 0.0], [3000.0, 0.0, 0.0], [1500.0, 2598.1, 0.0],
+                   [1500.0, 866.0, -1224.7]]
+PLAN_EXAMPLE = {
+    "network_id": "cell-7", "kind": "multilateration.plan",
+    "measured_at": "2026-12-01T08:00:00Z", "operator": "J. Smith",
+    "data": {"layout_name": "as drawn", "sigma": 0.001,
+             "stations": [{"id": f"B{i + 1}", "nominal": p}
+                          for i, p in enumerate(_PAPER_STATIONS)],
+             "targets": [[500.0, 400.0, 900.0], [2500.0, 600.0, 1800.0],
+                         [1500.0, 2400.0, 2600.0], [800.0, 1900.0, 3300.0],
+                         [2200.0, 1500.0, 1200.0], [1400.0, 900.0, 2100.0],
+                         [300.0, 2800.0, 1500.0], [2900.0, 2700.0, 3000.0],
+                         [1000.0, 100.0, 2800.0], [1900.0, 1200.0, 600.0]],
+             "volume": {"min": [0.0, 0.0, 500.0], "max": [3000.0, 3000.0, 3500.0],
+                        "step": 500.0},
+             "alternatives": [{"name": "B4 lower", "stations": [
+                 {"id": f"B{i + 1}", "nominal": [*p[:2], -3000.0 if i == 3 else p[2]]}
+                 for i, p in enumerate(_PAPER_STATIONS)]}]},
+}
+UPLOAD_EXAMPLES = {
+    "selfcal": {"summary": "Self-calibration of a 4-station network (readings shortened)",
+                "value": UPLOAD_EXAMPLE},
+    "plan": {"summary": "Two layouts planned side by side (no readings needed)",
+             "value": PLAN_EXAMPLE},
+}
 
 
 def job_out(job: Job) -> JobOut:
@@ -47,7 +72,7 @@ def job_out(job: Job) -> JobOut:
     summary="Upload a measurement session; its job is queued",
     openapi_extra={"requestBody": {"required": True, "content": {
         "application/json": {"schema": {"$ref": "#/components/schemas/SessionUpload"},
-                             "example": UPLOAD_EXAMPLE},
+                             "examples": UPLOAD_EXAMPLES},
         "multipart/form-data": {
             "schema": {"type": "object", "required": ["session"], "properties": {
                 "session": {"type": "string", "description": "The JSON envelope; table fields "

@@ -6,6 +6,7 @@ import numpy as np
 
 from metrology import multilateration as ml
 from metrology.errors import ConvergenceError, DataError, MetrologyError
+from schemas.sessions import MultilaterationPlanData
 from service.registry.versions import NewCalibration
 from service.usecases.compute import JobContext, Outcome
 from service.usecases.runners.common import readings, reference_checks, wire_fields
@@ -128,8 +129,9 @@ def run_plan(ctx: JobContext) -> Outcome:
     return Outcome(result=result, summary=summary)
 
 
-def _compare(d, k: float, stations: np.ndarray, home: np.ndarray | None,
-             targets: np.ndarray, abs_sigma: float | None, volume, shape
+def _compare(d: MultilaterationPlanData, k: float, stations: np.ndarray,
+             home: np.ndarray | None, targets: np.ndarray, abs_sigma: float | None,
+             volume: tuple[np.ndarray, np.ndarray] | None, shape: tuple[int, int, int]
              ) -> ml.LayoutComparison:
     """The main layout and the upload's alternatives side by side (a degenerate
     alternative is a row of the comparison); an input error names the upload's field."""

@@ -478,9 +478,9 @@ def frozen_newton(y: np.ndarray, w: np.ndarray, n: int, absolute: bool, cols: np
         wsum = wrel + wr[:, n:] if absolute else wrel
         wu = np.multiply(wsum[:, :, None], u, out=u)  # (m, n, 3, Na); overwrites u
         bt = wu.sum(axis=1)  # (m, 3, Na): targets' gradients
-        sr = wrel.sum(axis=0)  # (n, Na)
-        gB = u0 * sr[:, None] - wu.sum(axis=0)  # (n, 3, Na)
-        gH = -(u0 * sr[:, None]).sum(axis=0)  # (3, Na)
+        u0sr = u0 * wrel.sum(axis=0)[:, None]  # (n, 3, Na)
+        gB = u0sr - wu.sum(axis=0)  # stations' gradients
+        gH = -u0sr.sum(axis=0)  # (3, Na): home point's gradient
         gq = np.concatenate([gB.reshape(3 * n, -1), gH])
         btf = bt.reshape(m * 3, -1)
         bred = gq[cols] - Ef.T @ btf

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
@@ -50,7 +51,8 @@ def ranges(prob: Problem, stations: np.ndarray, home: np.ndarray, y: np.ndarray 
     return rng
 
 
-HOME_CANDIDATES = 7  # rows of home_candidates: the centroid and 6 points around it
+_HOME_OFFSETS = (-0.5, 0.5)  # x the layout's RMS extent, along each principal axis
+HOME_CANDIDATES = 1 + 3 * len(_HOME_OFFSETS)  # rows of home_candidates
 
 
 def home_candidates(stations: np.ndarray) -> np.ndarray:
@@ -62,9 +64,17 @@ def home_candidates(stations: np.ndarray) -> np.ndarray:
     ext = np.sqrt((s ** 2).sum(-1) / stations.shape[-2])[..., None]
     cands = [c]
     for k in range(3):
-        for f in (-0.5, 0.5):
+        for f in _HOME_OFFSETS:
             cands.append(c + f * ext * vt[..., k, :])
     return np.stack(cands, axis=-2)
+
+
+def lean_home_starts(stations: np.ndarray) -> Iterator[np.ndarray | None]:
+    """The rows of :func:`home_candidates` for one layout (n, 3), lazily: None first (the
+    centroid, :func:`estimate_home_lean`'s default), the others computed only if asked for
+    (the common case needs the first one only)."""
+    yield None
+    yield from home_candidates(stations)[1:]
 
 
 def start_targets(prob: Problem, stations: np.ndarray, home: np.ndarray) -> np.ndarray:

@@ -62,7 +62,7 @@ from metrology.multilateration._start import (
     assess_fast,
     estimate_home,
     estimate_home_lean,
-    home_candidates,
+    lean_home_starts,
     restart_layouts,
     start_targets,
     to_frame,
@@ -313,11 +313,8 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
             # and the targets trilaterated from it; if that start ends in a wrong minimum,
             # the same from the other home candidates one by one (~1.5 ms each), and the
             # batched candidates of estimate_home only if none leads to a plausible solution
-            cands = None
-            for kc in range(HOME_CANDIDATES):
-                if kc == 1:
-                    cands = home_candidates(S0)
-                H0l = estimate_home_lean(prob, S0, w0, None if cands is None else cands[kc])
+            for kc, start in enumerate(lean_home_starts(S0)):
+                H0l = estimate_home_lean(prob, S0, w0, start)
                 if H0l is None:
                     continue
                 try:

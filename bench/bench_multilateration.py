@@ -91,7 +91,8 @@ def _baseline_fun(n, m, L, cols, sparse_jac=False):
         r = (d - d0) - L
         return (r[valid] / SIGMA)
 
-    def jac(x):
+    def blocks(x):
+        """Unit vectors u (m, n, 3) and the system-parameter Jacobian (m, n, p)."""
         S, H, T = unpack_x(x)
         dT = T[:, None] - S[None]
         u = dT / np.linalg.norm(dT, axis=-1)[..., None]
@@ -99,28 +100,25 @@ def _baseline_fun(n, m, L, cols, sparse_jac=False):
         Jq = np.zeros((m, n, n + 1, 3))
         Jq[:, ar, ar, :] = u0[None] - u
         Jq[:, :, n, :] = -u0[None]
+        return u, Jq.reshape(m, n, -1)[:, :, cols]
+
+    def jac(x):
+        u, Js = blocks(x)
         Jt = np.zeros((m, n, m, 3))
         Jt[am[:, None], ar[None, :], am[:, None], :] = u
-        J = np.concatenate([Jq.reshape(m, n, -1)[:, :, cols], Jt.reshape(m, n, -1)], axis=-1)
+        J = np.concatenate([Js, Jt.reshape(m, n, -1)], axis=-1)
         return J[valid] / SIGMA
 
     if not sparse_jac:
         return fun, jac
     assert valid.all()
-    p = len(cols)
     rows = np.repeat(np.arange(m * n), p + 3)
     tcol = p + 3 * np.repeat(am, n)[:, None] + np.arange(3)
     ccol = np.concatenate([np.broadcast_to(np.arange(p), (m * n, p)), tcol], axis=1).ravel()
 
     def jac_sparse(x):
-        S, H, T = unpack_x(x)
-        dT = T[:, None] - S[None]
-        u = dT / np.linalg.norm(dT, axis=-1)[..., None]
-        u0 = (H - S) / np.linalg.norm(H - S, axis=-1)[:, None]
-        Jq = np.zeros((m, n, n + 1, 3))
-        Jq[:, ar, ar, :] = u0[None] - u
-        Jq[:, :, n, :] = -u0[None]
-        data = np.concatenate([Jq.reshape(m * n, -1)[:, cols], u.reshape(m * n, 3)], axis=1)
+        u, Js = blocks(x)
+        data = np.concatenate([Js.reshape(m * n, p), u.reshape(m * n, 3)], axis=1)
         return sp.csr_matrix((data.ravel() / SIGMA, (rows, ccol)), shape=(m * n, p + 3 * m))
 
     return fun, jac_sparse

@@ -228,6 +228,14 @@ def test_plan_alternatives_are_validated_and_a_degenerate_one_is_reported(client
     table = next(t for t in rep["tables"] if t["id"] == "layout_comparison")
     assert [r["name"] for r in table["rows"]] == ["planned", "flat"]
     assert table["rows"][1]["status"] == "degenerate: ill_conditioned"
+    # a degenerate *main* layout fails the job as it does without alternatives
+    good = [{"name": "good", "stations": [{"id": f"S{i}", "nominal": list(map(float, p))}
+                                           for i, p in enumerate(NOMINAL_STATIONS)]}]
+    for alternatives in (good, ok):
+        job = _run(client, _plan_body(network, flat, targets, alternatives=alternatives))
+        assert job["status"] == "failed", job
+        assert job["error"]["field"] == "data.stations[].nominal", job["error"]
+        assert job["error"]["reason"] == "ill_conditioned", job["error"]
 
 
 def test_calibration_history_replays_from_the_verbatim_sessions(client, network):

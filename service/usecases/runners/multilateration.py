@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from metrology import multilateration as ml
-from metrology.errors import ConvergenceError, DataError, MetrologyError
+from metrology.errors import ConvergenceError, DataError, GeometryError, MetrologyError
 from schemas.sessions import MultilaterationPlanData
 from service.registry.versions import NewCalibration
 from service.usecases.compute import JobContext, Outcome
@@ -110,15 +112,21 @@ def run_plan(ctx: JobContext) -> Outcome:
         shape = tuple(int(n) for n in np.floor((hi - lo) / (d.volume.step * k)) + 1)
     home = np.array(d.home, float) * k if d.home is not None else None
     abs_sigma = d.absolute_sigma * k if d.absolute_sigma is not None else None
-    # the main layout first: if it cannot be planned the job fails naming data.stations
-    res = ml.plan_layout(stations, targets, d.sigma * k, datum=d.datum, home=home,
-                         absolute_sigma=abs_sigma, volume=volume, grid_shape=shape)
+
+    def plan_main() -> ml.PlanningResult:
+        # a main layout that cannot be planned fails the job, naming data.stations
+        return ml.plan_layout(stations, targets, d.sigma * k, datum=d.datum, home=home,
+                              absolute_sigma=abs_sigma, volume=volume, grid_shape=shape)
+
+    cmp = _compare(d, k, stations, home, targets, abs_sigma, volume, shape, plan_main) \
+        if d.alternatives else None
+    res = cmp.plans[0] if cmp is not None else plan_main()
+    assert res is not None
     result = {**res.to_dict(), "station_ids": [s.id for s in d.stations], "units": UNITS,
               "pdop_threshold": d.pdop_threshold, "layout_name": d.layout_name}
     summary = {"sum_of_variances": result.get("sum_of_variances"),
                "max_parameter_sigma": max(result.get("parameter_sigmas") or [0.0])}
-    if d.alternatives:
-        cmp = _compare(d, k, stations, home, targets, abs_sigma, volume, shape)
+    if cmp is not None:
         result["alternatives"] = [
             {"name": a.name, "station_ids": [s.id for s in a.stations],
              **({"status": "ok", **pl.to_dict()} if pl is not None else
@@ -131,20 +139,26 @@ def run_plan(ctx: JobContext) -> Outcome:
 
 def _compare(d: MultilaterationPlanData, k: float, stations: np.ndarray,
              home: np.ndarray | None, targets: np.ndarray, abs_sigma: float | None,
-             volume: tuple[np.ndarray, np.ndarray] | None, shape: tuple[int, int, int]
-             ) -> ml.LayoutComparison:
+             volume: tuple[np.ndarray, np.ndarray] | None, shape: tuple[int, int, int],
+             plan_main: Callable[[], ml.PlanningResult]) -> ml.LayoutComparison:
     """The main layout and the upload's alternatives side by side (a degenerate
-    alternative is a row of the comparison); an input error names the upload's field."""
+    alternative is a row of the comparison); an input error names the upload's field. If
+    the main layout cannot be planned, ``plan_main`` is called to raise its own error (the
+    same as without alternatives)."""
     lays = [stations] + [np.array([s.nominal for s in a.stations], float) * k
                          for a in d.alternatives]
     homes = [home] + [np.array(a.home, float) * k if a.home is not None else None
                       for a in d.alternatives]
     try:
-        return ml.compare_layouts(lays, targets, d.sigma * k,
-                                  names=[d.layout_name] + [a.name for a in d.alternatives],
-                                  homes=homes, datum=d.datum, absolute_sigma=abs_sigma,
-                                  volume=volume, grid_shape=shape,
-                                  pdop_threshold=d.pdop_threshold)
+        cmp = ml.compare_layouts(lays, targets, d.sigma * k,
+                                 names=[d.layout_name] + [a.name for a in d.alternatives],
+                                 homes=homes, datum=d.datum, absolute_sigma=abs_sigma,
+                                 volume=volume, grid_shape=shape,
+                                 pdop_threshold=d.pdop_threshold)
+    except GeometryError as exc:
+        if exc.field == "layouts":  # no layout can be planned, the main one neither
+            plan_main()
+        raise
     except MetrologyError as exc:
         head, _, rest = (exc.field or "").partition("].")
         if head.startswith("layouts["):
@@ -155,6 +169,9 @@ def _compare(d: MultilaterationPlanData, k: float, stations: np.ndarray,
             else:  # a shared input (targets, datum)
                 exc.field = f"data.{rest}"
         raise
+    if cmp.plans[0] is None:
+        plan_main()
+    return cmp
 
 
 RUNNERS = {"multilateration.selfcal": run_selfcal, "multilateration.measure": run_measure,

@@ -62,6 +62,12 @@ def _best_point(stations: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndar
     return G[int(np.nanargmin(np.where(np.isfinite(v), v, np.inf)))]
 
 
+def _column(rows: Sequence[Mapping[str, Any]], key: str) -> np.ndarray:
+    """``key`` of every row as floats, NaN where missing or not a finite number."""
+    return np.array([np.nan if C.num(r.get(key)) is None else C.num(r.get(key))
+                     for r in rows], float)
+
+
 def _rejected_mask(result: Mapping[str, Any], shape: tuple[int, ...]) -> np.ndarray:
     mask = np.zeros(shape, bool)
     for r in result.get("rejected") or []:
@@ -200,8 +206,7 @@ def _layout_comparison_fig(result: Mapping[str, Any], notes: list[str]) -> Figur
     sig = np.array([C.sigmas_from(plans[n]) for n in names], float) if same else None
 
     def col(key: str, scale: float = 1.0) -> np.ndarray:
-        return np.array([np.nan if C.num(r.get(key)) is None else scale * C.num(r.get(key))
-                         for r in rows], float)
+        return scale * _column(rows, key)
 
     return _fig("layout_comparison", "Layouts side by side",
                 "Left: predicted σ of every system parameter per layout (µm, datum frame of "
@@ -223,8 +228,7 @@ def _reference_fig(result: Mapping[str, Any], tol: Mapping[str, Any], notes: lis
     ids = [r.get("id") or f"#{r.get('index')}" for r in refs]
 
     def col(key: str) -> np.ndarray:
-        return np.array([np.nan if C.num(r.get(key)) is None else C.num(r.get(key))
-                         for r in refs], float)
+        return _column(refs, key)
     return [_fig("reference", "Errors at reference points",
                  "|measured − known| (bars, µm) against the expanded uncertainty U (k = 2, "
                  "black ticks); E_n = |e| / U annotated; red: E_n above the tolerance.",

@@ -90,6 +90,27 @@ def values_for(names: Sequence[str], p: Mapping[str, Any], wmps: bool) -> np.nda
     return np.array(out)
 
 
+_TRANSMITTER_COLUMNS = [{"key": "transmitter", "label": "Transmitter"},
+                        {"key": "cx", "label": "centre x", "unit": "mm"},
+                        {"key": "cy", "label": "centre y", "unit": "mm"},
+                        {"key": "cz", "label": "centre z", "unit": "mm"},
+                        {"key": "scx", "label": "σ cx", "unit": "mm"},
+                        {"key": "scy", "label": "σ cy", "unit": "mm"},
+                        {"key": "scz", "label": "σ cz", "unit": "mm"},
+                        {"key": "s_T", "label": "max σ T", "unit": "mm"},
+                        {"key": "s_rot", "label": "max σ rot", "unit": "µrad"}]
+
+
+def transmitters_table(trs: Sequence[Mapping[str, Any]], ids: Sequence[str],
+                       cov: np.ndarray | None, title: str, note: str | None
+                       ) -> dict[str, Any]:
+    """The table of transmitter centres c = -Rᵀ T (mm) with their sigmas from the pose
+    covariance (rad, mm; 6 rows per transmitter)."""
+    return {"id": "transmitters", "title": title,
+            "columns": [dict(c) for c in _TRANSMITTER_COLUMNS],
+            "rows": transmitter_rows(trs, ids, cov), "total_rows": len(trs), "note": note}
+
+
 def transmitter_rows(trs: Sequence[Mapping[str, Any]], ids: Sequence[str],
                       cov: np.ndarray | None) -> list[dict[str, Any]]:
     rows = []

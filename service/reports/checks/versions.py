@@ -34,7 +34,7 @@ from service.reports.checks.tables import (
     parameter_table,
     stations_table,
     transmitter_centre_cov,
-    transmitter_rows,
+    transmitters_table,
     values_for,
 )
 
@@ -179,19 +179,9 @@ def build_version_report(version: Mapping[str, Any],
     p = version.get("parameters") or {}
     tables: list[dict] = []
     if wm:
-        tables.append({"id": "transmitters", "title": "Transmitter centres",
-                       "columns": [{"key": "transmitter", "label": "Transmitter"},
-                                   {"key": "cx", "label": "centre x", "unit": "mm"},
-                                   {"key": "cy", "label": "centre y", "unit": "mm"},
-                                   {"key": "cz", "label": "centre z", "unit": "mm"},
-                                   {"key": "scx", "label": "σ cx", "unit": "mm"},
-                                   {"key": "scy", "label": "σ cy", "unit": "mm"},
-                                   {"key": "scz", "label": "σ cz", "unit": "mm"},
-                                   {"key": "s_T", "label": "max σ T", "unit": "mm"},
-                                   {"key": "s_rot", "label": "max σ rot", "unit": "µrad"}],
-                       "rows": transmitter_rows(p.get("transmitters") or [],
-                                                 p.get("transmitter_ids") or [], cov),
-                       "total_rows": len(p.get("transmitters") or []), "note": None})
+        tables.append(transmitters_table(p.get("transmitters") or [],
+                                         p.get("transmitter_ids") or [], cov,
+                                         "Transmitter centres", None))
     else:
         tables.append(stations_table(p, sig, names))
     values = values_for(names, p, wm)

@@ -31,7 +31,7 @@ from service.reports.checks.measurements import (
     u3d_summary,
     worst_points_table,
 )
-from service.reports.checks.tables import parameter_table, transmitter_rows
+from service.reports.checks.tables import parameter_table, transmitters_table
 
 
 def orientation_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mapping[str, Any]
@@ -70,19 +70,9 @@ def orientation_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: M
         tables.append(t)
     ids = list(cal.get("transmitter_ids") or result.get("transmitter_ids") or [])
     trs = cal.get("transmitters") or result.get("transmitters") or []
-    tables.insert(0, {"id": "transmitters", "title": "Transmitter poses (centre in the global "
-                      "frame)",
-                      "columns": [{"key": "transmitter", "label": "Transmitter"},
-                                  {"key": "cx", "label": "centre x", "unit": "mm"},
-                                  {"key": "cy", "label": "centre y", "unit": "mm"},
-                                  {"key": "cz", "label": "centre z", "unit": "mm"},
-                                  {"key": "scx", "label": "σ cx", "unit": "mm"},
-                                  {"key": "scy", "label": "σ cy", "unit": "mm"},
-                                  {"key": "scz", "label": "σ cz", "unit": "mm"},
-                                  {"key": "s_T", "label": "max σ T", "unit": "mm"},
-                                  {"key": "s_rot", "label": "max σ rot", "unit": "µrad"}],
-                      "rows": transmitter_rows(trs, ids, cov), "total_rows": len(trs),
-                      "note": "centre = −Rᵀ T; σ from the pose covariance."})
+    tables.insert(0, transmitters_table(trs, ids, cov,
+                                        "Transmitter poses (centre in the global frame)",
+                                        "centre = −Rᵀ T; σ from the pose covariance."))
     tables.insert(1, parameter_table(names, arr(result.get("parameters"), 1), sig,
                                       result.get("monte_carlo"), title="Pose parameters",
                                       unit_of=lambda n: "rad" if ".rot_" in n else "mm"))

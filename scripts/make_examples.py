@@ -192,8 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     v1 = version_dict(ctx_sc, out_sc, 1, status="active")
     if not only or "measurement" in only:
         job("measurement", *measure(rng, v1))
-    if not only or "planning" in only:
-        job("planning", *plan(rng))
+    if not only or "planning" in only:  # its own generator: the same with or without --only
+        job("planning", *plan(np.random.default_rng(20261202)))
     if not only or "version" in only:
         history = [v1]
         # two later recalibrations of the same cell: station 3 settles by ~40 µm

@@ -17,7 +17,10 @@ class Tolerances(Strict):
     max_standardised_residual: PositiveFinite | None = Field(
         None, description="Largest |w| accepted; default: Baarda's critical value at alpha."
     )
-    max_pdop: PositiveFinite = Field(3.0, description="Largest PDOP / geometry figure accepted.")
+    max_pdop: PositiveFinite = Field(
+        3.0, description="Largest PDOP accepted: for a self-calibration the median PDOP of its "
+        "targets (the target set's geometry; 20 random targets of the paper's layout give "
+        "2.0-2.6), for a measurement every measured point.")
     mc_ratio_band: PositiveFinite = Field(0.2, description="Accept |MC/linear sigma - 1| below.")
     max_en: PositiveFinite = Field(1.0, description="Largest E_n at reference points.")
     max_rejected_fraction: Annotated[float, Field(ge=0, le=1)] = Field(

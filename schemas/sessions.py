@@ -95,7 +95,41 @@ class MultilaterationSelfCalData(Strict):
                 "shape", "absolute has {got} rows, lengths has {want}",
                 {"got": len(self.absolute), "want": len(self.lengths)},
             )
+        _check_selfcal_counts(self.lengths, self.absolute, n)
         return self
+
+
+def _check_selfcal_counts(lengths: list[list], absolute: list[list] | None, n: int) -> None:
+    """Counts that make a self-calibration unsolvable, known at upload (422, not a failed
+    job): fewer than 4 stations, a target with fewer than 3 readings, too few targets, or
+    fewer readings (relative + absolute) than unknowns 3 m + 3 n - 3 (DESIGN.md section 1)."""
+    if n < 4:
+        raise PydanticCustomError(
+            "too_few_stations", "{field}: a self-calibration needs at least 4 stations "
+            "(3-2-1 datum, Takatsuji), got {got}", {"field": "stations", "got": n})
+    m = len(lengths)
+    min_targets = -(-(3 * n - 3) // (n - 3))
+    if m < min_targets:
+        raise PydanticCustomError(
+            "too_few_targets", "{field}: {n} stations need at least {want} targets "
+            "(n m >= 3 m + 3 n - 3), got {got}",
+            {"field": "lengths", "n": n, "want": min_targets, "got": m})
+    rows = zip(lengths, absolute, strict=True) if absolute is not None else \
+        ((row, ()) for row in lengths)
+    total = 0
+    for j, (row, arow) in enumerate(rows):
+        k = sum(v is not None for v in row) + sum(v is not None for v in arow)
+        if k < 3:
+            raise PydanticCustomError(
+                "too_few_readings", "{field}[{row}] has {got} readings; a target needs at "
+                "least 3 to be located", {"field": "lengths", "row": j, "got": k})
+        total += k
+    unknowns = 3 * m + 3 * n - 3
+    if total < unknowns:
+        raise PydanticCustomError(
+            "under_determined", "{field}: {got} readings for {want} unknowns (3 x {m} targets "
+            "+ {p} system parameters): under-determined",
+            {"field": "lengths", "got": total, "want": unknowns, "m": m, "p": 3 * n - 3})
 
 
 class ReferencePoint(Strict):

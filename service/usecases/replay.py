@@ -9,6 +9,7 @@ is called (CLI / worker), never in an HTTP request.
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -17,6 +18,7 @@ from sqlalchemy.orm import undefer
 
 from service.db.engine import unit_of_work
 from service.db.models import CalibrationVersion, MeasurementSession
+from service.registry.arrays import pack
 from service.registry.versions import load_covariance
 from service.usecases.compute import load_context, runners
 
@@ -28,6 +30,7 @@ class ReplayResult:
     status: str
     inputs_intact: bool  # stored bytes hash to the SHA-256 the version names
     reproduced: bool  # parameters and covariance agree within the tolerances
+    identical: bool  # the recomputed parameters and covariance are the same bytes
     max_parameter_difference: float | None  # mm (rad for wMPS rotations)
     max_covariance_difference: float | None  # relative to the largest variance
     software_then: str | None
@@ -42,6 +45,8 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
                        .where(CalibrationVersion.id == version_id)).scalar_one()
         stored_cov = load_covariance(v)
         stored = dict(zip(v.parameter_names, _parameter_vector(v.parameters), strict=False))
+        stored_bytes = (json.dumps(v.parameters, sort_keys=True), v.covariance_sha256,
+                        v.variance_factor, v.dof)
         intact = True
         for ref in v.inputs:
             sess = db.execute(select(MeasurementSession).options(undefer(MeasurementSession.raw))
@@ -51,7 +56,7 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
                 "software_then": (v.solver or {}).get("version")}
         job_id = v.job_id
     if not intact:
-        return ReplayResult(**head, inputs_intact=False, reproduced=False,
+        return ReplayResult(**head, inputs_intact=False, reproduced=False, identical=False,
                             max_parameter_difference=None, max_covariance_difference=None,
                             message="an input session no longer matches its SHA-256")
     ctx = load_context(job_id)
@@ -62,10 +67,18 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
     scale = float(np.max(np.abs(np.diag(stored_cov)))) or 1.0
     dc = float(np.max(np.abs(new.covariance - stored_cov))) / scale
     ok = dp <= tol_parameter and dc <= tol_covariance
+    # same input, same output bytes: the seed derives from the session's SHA-256, so a
+    # replay on the same software recomputes the stored parameters and covariance exactly
+    # (JSON floats round-trip; the covariance is compared by the SHA-256 of its bytes)
+    fresh_bytes = (json.dumps(json.loads(json.dumps(new.parameters)), sort_keys=True),
+                   pack(np.asarray(new.covariance, float))[3], new.variance_factor, new.dof)
+    same = fresh_bytes == stored_bytes
     msg = ("reproduced" if ok else "NOT reproduced") + (
+        " bit for bit" if same else "") + (
         f": max parameter difference {dp:.2e}, max covariance difference {dc:.2e} (relative)")
-    return ReplayResult(**head, inputs_intact=True, reproduced=ok, max_parameter_difference=dp,
-                        max_covariance_difference=dc, message=msg)
+    return ReplayResult(**head, inputs_intact=True, reproduced=ok, identical=same,
+                        max_parameter_difference=dp, max_covariance_difference=dc,
+                        message=msg)
 
 
 def _parameter_vector(parameters: dict) -> list[float]:

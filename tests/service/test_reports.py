@@ -65,7 +65,8 @@ def selfcal_result(rng: np.random.Generator, *, m: int = 20, vf: float = 1.05,
          "monte_carlo": ({"trials": 200, "sigmas": (sig * 1.05).tolist(),
                           "linear_sigmas": sig.tolist(), "ratio": [1.05] * 9} if mc else None),
          "pdop": C.pdop_values(T, S4).tolist(), "station_ids": ["B1", "B2", "B3", "B4"],
-         "units": {"length": "mm", "angle": "rad"}}
+         "units": {"length": "mm", "angle": "rad"},
+         "flags": [], "handedness": {"decided": True, "sign": -1, "evidence": 12.2}}
     return d
 
 

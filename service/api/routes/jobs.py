@@ -21,16 +21,28 @@ from service.usecases import sessions as sessions_uc
 router = APIRouter(tags=["sessions and jobs"])
 _CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
 
+_PAPER_STATIONS = [[0.0, 0.0, 0.0], [3000.0, 0.0, 0.0], [1500.0, 2598.1, 0.0],
+                   [1500.0, 866.0, -1224.7]]
 UPLOAD_EXAMPLE = {
     "network_id": "cell-7", "kind": "multilateration.selfcal",
     "measured_at": "2026-12-01T08:00:00Z", "operator": "J. Smith",
     "units": {"length": "mm", "angle": "rad"},
     "instruments": [{"id": "B1", "serial": "LTI-0042"}],
-    "data": {"stations": [{"id": "B1"}, {"id": "B2"}, {"id": "B3"}, {"id": "B4"}],
-             "lengths": [[12.5, -3.1, 40.2, 8.8], [None, 1.0, 2.0, 3.0]], "sigma": 0.001},
+    "data": {"stations": [{"id": f"B{i + 1}", "nominal": p}
+                          for i, p in enumerate(_PAPER_STATIONS)],
+             # 10 targets of the paper's box seen by 4 stations (40 readings, 39 unknowns:
+             # the smallest solvable session); a null would be a missing reading
+             "lengths": [[502.99, -58.3968, 1041.2653, 682.4071],
+                         [946.3017, -1125.1278, 1196.4181, 455.7473],
+                         [1699.2159, 1188.2654, 1091.8991, 1524.3643],
+                         [839.696, -419.6763, -123.9411, 140.4491],
+                         [446.1637, -1563.1681, -40.4644, -487.5701],
+                         [-415.8636, -579.1575, 668.4978, -63.1375],
+                         [-322.0803, -980.0619, -1398.5029, -1336.0119],
+                         [-709.5993, -1392.5283, -376.4633, -1109.4679],
+                         [-137.7857, -1388.7144, -310.843, -760.5627],
+                         [1200.3427, 912.5588, 783.8759, 1123.7256]], "sigma": 0.001},
 }
-_PAPER_STATIONS = [[0.0, 0.0, 0.0], [3000.0, 0.0, 0.0], [1500.0, 2598.1, 0.0],
-                   [1500.0, 866.0, -1224.7]]
 PLAN_EXAMPLE = {
     "network_id": "cell-7", "kind": "multilateration.plan",
     "measured_at": "2026-12-01T08:00:00Z", "operator": "J. Smith",
@@ -49,7 +61,7 @@ PLAN_EXAMPLE = {
                  for i, p in enumerate(_PAPER_STATIONS)]}]},
 }
 UPLOAD_EXAMPLES = {
-    "selfcal": {"summary": "Self-calibration of a 4-station network (readings shortened)",
+    "selfcal": {"summary": "Self-calibration of a 4-station network (10 targets)",
                 "value": UPLOAD_EXAMPLE},
     "plan": {"summary": "Two layouts planned side by side (no readings needed)",
              "value": PLAN_EXAMPLE},

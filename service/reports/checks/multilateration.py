@@ -23,6 +23,8 @@ from service.reports.checks.adjustment import (
 )
 from service.reports.checks.common import (
     arr,
+    check,
+    compare,
     fmt,
     not_applicable,
     num,
@@ -64,9 +66,8 @@ def selfcal_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mappi
     checks.append(parameter_sigma_check(
         names, sig, tol["max_parameter_sigma"], label="station coordinate",
         selector=lambda n: (station_index(n) or (0, 0))[0] > 0, extra=extra))
-    checks.append(geometry_check(_pdop_of(result, "targets"), tol["max_pdop"],
-                                  what="PDOP", missing="no PDOP and no target coordinates "
-                                  "in the result", extra={"points": "targets"}))
+    checks.append(selfcal_geometry_check(_pdop_of(result, "targets"), tol["max_pdop"]))
+    checks.append(integrity_check(result))
     checks.append(mc_check(result, tol, names))
     refs = result.get("reference_checks")
     c, t = reference_check(refs, tol, "a self-calibration session carries no reference points")
@@ -86,6 +87,58 @@ def selfcal_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mappi
                "max_standardised_residual": num(result.get("max_standardised_residual")),
                "n_rejected": len(result.get("rejected") or [])}
     return checks, tables, summary, notes
+
+
+def selfcal_geometry_check(values: np.ndarray | None, limit: float) -> dict[str, Any]:
+    """Geometry of a self-calibration: the *median* PDOP of its targets against ``limit``.
+
+    The targets of a self-calibration are nuisance parameters: what the check guards is the
+    geometry of the target set as a whole (targets clustered near the stations' plane or on
+    one side of the network), not single targets. Single targets always include a few
+    poorly seen ones: 20 random targets of the paper's layout have a largest PDOP of
+    2.7-3.2 (median 2.25), so judging the largest would fail sound calibrations. The
+    calibration's own geometry (near-coplanar stations, Table 2) shows in the station
+    sigmas (``parameter_sigmas``) and the condition checks of the solver, not in the
+    target PDOP, which barely depends on z4. Targets above the limit are counted in the
+    details."""
+    c = geometry_check(values, limit, what="PDOP", missing="no PDOP and no target "
+                       "coordinates in the result", extra={"points": "targets"},
+                       title="Geometry of the target set (median target PDOP)")
+    if c["status"] in ("pass", "fail"):
+        med = c["details"].get("median")
+        c2 = compare("geometry", med, limit, what="median target PDOP", plots=c["plots"],
+                     details=c["details"], title=c["title"])
+        if c2["status"] == "pass" and c["details"].get("n_over"):
+            c2["reason"] = (f"{c['details']['n_over']} single target(s) above PDOP "
+                            f"{fmt(limit)} (largest {fmt(c['value'])}); the set as a whole "
+                            "is well conditioned")
+        return c2
+    return c
+
+
+def integrity_check(result: Mapping[str, Any]) -> dict[str, Any]:
+    """Whether the solution can be trusted as *the* solution: the engine's flags
+    (handedness not decided by the nominal, data snooping stopped at its limit, many
+    removals, ...). A flag of severity ``fail`` fails the report, ``warn`` warns."""
+    flags = result.get("flags")
+    hand = result.get("handedness") or {}
+    details = {"handedness_decided": hand.get("decided"),
+               "handedness_evidence": num(hand.get("evidence")),
+               "n_flags": None if flags is None else len(flags)}
+    title = "Solution integrity (handedness, wrong minima, snooping limits)"
+    if flags is None:
+        return not_applicable("solution_integrity", "the result carries no integrity flags",
+                              details=details, title=title)
+    bad = [f for f in flags if f.get("severity") == "fail"]
+    warn = [f for f in flags if f.get("severity") != "fail"]
+    for f in flags:
+        details[f"flag.{f.get('code')}"] = f.get("severity")
+    if bad or warn:
+        text = "; ".join(f"{f.get('code')}: {f.get('message')}" for f in bad + warn)
+        return check("solution_integrity", "fail" if bad else "warn", value=len(flags),
+                     reason=text, details=details, title=title)
+    return check("solution_integrity", "pass", value=0, comparison="<=", threshold=0,
+                 details=details, title=title)
 
 
 def _pdop_of(result: Mapping[str, Any], points_key: str) -> np.ndarray | None:

@@ -11,6 +11,12 @@ def readings(rows, scale: float = 1.0) -> np.ndarray:
     return np.array(rows, dtype=float) * scale
 
 
+def content_seed(session_sha256: str, given: int | None) -> int:
+    """The random seed of a job: the session's own ``seed`` if it gives one, else the first
+    64 bits of its SHA-256, so the same upload gives the same bytes on every run (replay)."""
+    return int(given) if given is not None else int(session_sha256[:16], 16)
+
+
 def reference_checks(points: np.ndarray, covariances: np.ndarray, refs, scale: float,
                      ids: list[str] | None = None) -> list[dict]:
     """Errors against independently known points, with E_n = |error| / expanded uncertainty.

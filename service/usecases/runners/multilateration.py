@@ -11,7 +11,12 @@ from metrology.errors import ConvergenceError, DataError, GeometryError, Metrolo
 from schemas.sessions import MultilaterationPlanData
 from service.registry.versions import NewCalibration
 from service.usecases.compute import JobContext, Outcome
-from service.usecases.runners.common import readings, reference_checks, wire_fields
+from service.usecases.runners.common import (
+    content_seed,
+    readings,
+    reference_checks,
+    wire_fields,
+)
 
 UNITS = {"length": "mm", "angle": "rad"}
 _SELFCAL_FIELDS = {"lengths": "data.lengths", "absolute": "data.absolute", "sigma": "data.sigma",
@@ -36,7 +41,8 @@ def run_selfcal(ctx: JobContext) -> Outcome:
     o = d.options
     options = ml.SelfCalOptions(datum=o.datum, robust=o.robust, reject_outliers=o.reject_outliers,
                              alpha=o.alpha, monte_carlo_trials=o.monte_carlo_trials,
-                             max_iterations=o.max_iterations, seed=o.seed)
+                             max_iterations=o.max_iterations,
+                             seed=content_seed(ctx.session["sha256"], o.seed))
     home = np.array(d.home, float) * k if d.home is not None else None
     res = ml.self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, home=home,
                             options=options)
@@ -57,7 +63,8 @@ def run_selfcal(ctx: JobContext) -> Outcome:
         covariance=covariance, datum=calib["datum"], variance_factor=result["variance_factor"],
         dof=result["dof"], residual_stats=stats,
         solver={"name": "metrology.multilateration.self_calibrate",
-                "settings": o.model_dump(), "sigma_mm": sigma.tolist()},
+                "settings": {**o.model_dump(), "seed": options.seed},
+                "sigma_mm": sigma.tolist()},
     )
     summary = {"converged": True, "variance_factor": result["variance_factor"],
                "dof": result["dof"], "global_test_passed": gt["passed"], **stats,

@@ -13,6 +13,13 @@ Covariance of a point = length noise + calibration:
 with u_i = (x - B_i)/|x - B_i|, c_i = |x - B_i| - |P_0 - B_i| and q the calibration's
 system parameters (d c_i/d B_i = u0_i - u_i, d c_i/d P_0 = -u0_i, u0_i the unit vector
 from B_i to P_0).  The calibration's covariance (already s0^2-scaled) is used as stored.
+
+Coverage (docs/DESIGN.md, "Coverage convention"): the length-noise part uses the a-priori
+sigma (infinite dof); the calibration part carries the calibration's dof f.  Each point's
+3-D region uses k^2 = 3 F(0.95; 3, nu) with the multivariate Welch-Satterthwaite dof
+nu = 3 f / tr((Sigma_x^-1 S Sigma_q S^T)^2) (:func:`metrology.adjustment.coverage.
+effective_dof`), each coordinate k = t(0.975; nu_i) with nu_i = f (Sigma_x,ii /
+(S Sigma_q S^T)_ii)^2.
 """
 
 from __future__ import annotations
@@ -23,6 +30,13 @@ from typing import Any
 import numpy as np
 
 from metrology._json import jsonable
+from metrology.adjustment.coverage import (
+    METHOD,
+    PROBABILITY,
+    coverage_factors,
+    effective_dof,
+    region_radius,
+)
 from metrology.adjustment.schur import inv_sym3
 from metrology.errors import DataError
 from metrology.multilateration.calibration import MultilaterationCalibration
@@ -46,6 +60,13 @@ class TrilaterationResult:
     :data:`POINT_STATUS`, ok (k,) bool, rms_residual (k,) mm (root mean square of the
     length residuals; 0 with exactly 3 unknowns fitted to 3 readings), n_used (k,)
     readings used, iterations of the batched Gauss-Newton.
+
+    Coverage (95 %): coverage_dof (k,) effective dof of each point's 3-D covariance (inf:
+    length noise only, or a calibration without an estimated variance factor),
+    coverage_dof_axes (k, 3) per coordinate, calibration_dof the calibration's f (inf if
+    not estimated or not included).  Derived: ``coverage_factor`` (k,) k_3d,
+    ``expanded_95`` (k, 3) per-coordinate U = t sigma, ``radius_95`` (k,) largest
+    semi-axis of the 95 % ellipsoid.
     """
 
     points: np.ndarray
@@ -56,6 +77,9 @@ class TrilaterationResult:
     rms_residual: np.ndarray
     n_used: np.ndarray
     iterations: int
+    coverage_dof: np.ndarray | None = None
+    coverage_dof_axes: np.ndarray | None = None
+    calibration_dof: float = float("inf")
 
     @property
     def ok(self) -> np.ndarray:
@@ -64,6 +88,28 @@ class TrilaterationResult:
     @property
     def sigmas(self) -> np.ndarray:
         return np.sqrt(np.clip(np.diagonal(self.covariance, axis1=1, axis2=2), 0, None))
+
+    def _dof(self) -> tuple[np.ndarray, np.ndarray]:
+        k = self.points.shape[0]
+        d3 = self.coverage_dof if self.coverage_dof is not None else np.full(k, np.inf)
+        da = (self.coverage_dof_axes if self.coverage_dof_axes is not None
+              else np.full((k, 3), np.inf))
+        return d3, da
+
+    @property
+    def coverage_factor(self) -> np.ndarray:
+        """(k,) k of each point's 95 % ellipsoid: k^2 = 3 F(0.95; 3, coverage_dof)."""
+        return np.where(self.ok, coverage_factors(PROBABILITY, 3, self._dof()[0]), np.nan)
+
+    @property
+    def expanded_95(self) -> np.ndarray:
+        """(k, 3) per-coordinate expanded uncertainty t(0.975; nu_i) sigma_i, mm."""
+        return coverage_factors(PROBABILITY, 1, self._dof()[1]) * self.sigmas
+
+    @property
+    def radius_95(self) -> np.ndarray:
+        """(k,) largest semi-axis of each point's 95 % ellipsoid, mm (NaN where not ok)."""
+        return region_radius(self.covariance, self.coverage_factor)
 
     def message(self, i: int) -> str:
         """Text of point i's status."""
@@ -78,6 +124,12 @@ class TrilaterationResult:
             "iterations": self.iterations,
             "messages": {str(k): v for k, v in POINT_STATUS.items()},
             "n_points": int(self.points.shape[0]), "n_ok": int(self.ok.sum()),
+            "coverage": {"probability": PROBABILITY, "method": METHOD + "; point dof by "
+                         "Welch-Satterthwaite (length noise a-priori, calibration with its "
+                         "dof)", "calibration_dof": self.calibration_dof},
+            "coverage_dof": np.where(self.ok, self._dof()[0], np.nan),
+            "coverage_factor": self.coverage_factor, "expanded_95": self.expanded_95,
+            "radius_95": self.radius_95,
         })
 
 
@@ -140,7 +192,21 @@ def trilaterate(calibration: MultilaterationCalibration, lengths: np.ndarray,
         out = _chunk(B, home, dead, u0, L[a:b], s_c, F, cols, max_iterations, tolerance)
         pts[a:b], cov[a:b], covn[a:b], status[a:b], rms[a:b], nused[a:b], it, pd[a:b] = out
         iters = max(iters, it)
-    return TrilaterationResult(pts, cov, covn, pd, status, rms, nused, iters)
+    f_cal = calibration.coverage_dof if include_calibration_covariance else float("inf")
+    dof3 = np.full(k, np.inf)
+    dofa = np.full((k, 3), np.inf)
+    good = status == 0
+    if np.isfinite(f_cal) and good.any():
+        Cc = cov[good] - covn[good]
+        dof3[good] = effective_dof(cov[good], [(Cc, f_cal)])
+        ct = np.diagonal(cov[good], axis1=1, axis2=2)
+        cc = np.diagonal(Cc, axis1=1, axis2=2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dofa[good] = np.where(cc > 0, f_cal * (ct / np.where(cc > 0, cc, 1.0)) ** 2,
+                                  np.inf)
+    return TrilaterationResult(pts, cov, covn, pd, status, rms, nused, iters,
+                               coverage_dof=dof3, coverage_dof_axes=dofa,
+                               calibration_dof=float(f_cal))
 
 
 def _sym3(a, b, c, d, e, f):

@@ -34,6 +34,7 @@ from typing import Any, Literal
 import numpy as np
 
 from metrology._json import jsonable
+from metrology.adjustment.coverage import coverage_dof, coverage_summary
 from metrology.adjustment.schur import TERMINATION, SchurLMResult
 from metrology.adjustment.statistics import GlobalTest, baarda_critical, global_test
 from metrology.errors import ConvergenceError, DataError, GeometryError
@@ -68,7 +69,10 @@ from metrology.multilateration._start import (
     to_frame,
 )
 from metrology.multilateration._stats import Stats
-from metrology.multilateration.calibration import MultilaterationCalibration
+from metrology.multilateration.calibration import (
+    MultilaterationCalibration,
+    result_coverage_fields,
+)
 from metrology.multilateration.dop import pdop
 from metrology.multilateration.model import frame_321, pack, unpack
 
@@ -171,6 +175,9 @@ class SelfCalResult:
     weights_factor: np.ndarray | None = None
     monte_carlo: dict[str, Any] | None = None
     options: SelfCalOptions = field(default_factory=SelfCalOptions)
+    #: 95 % coverage of the s0^2-scaled covariances (coverage.coverage_summary: probability,
+    #: dof (None = a-priori), method, k_1d, k_2d, k_3d; k^2 = d F(p; d, dof))
+    coverage: dict[str, Any] = field(default_factory=lambda: coverage_summary(None))
 
     @property
     def converged(self) -> bool:
@@ -236,6 +243,11 @@ class SelfCalResult:
             "monte_carlo": mc,
             "pdop": self.target_pdop,
             "n_observations": self.n_observations,
+            "coverage": self.coverage,
+            "target_covariances": self.target_covariances,
+            **result_coverage_fields(self.parameter_names, self.covariance,
+                                     self.target_covariances, self.stations.shape[0],
+                                     self.coverage),
         })
 
 
@@ -518,7 +530,7 @@ def _finalise(prob: Problem, adj: Adjustment, opts: SelfCalOptions, R: np.ndarra
         message="; ".join(msg_parts), history=tuple(history), attempts=tuple(attempts),
         datum=datum, n_observations=int(np.count_nonzero(used)), target_pdop=pd,
         weights_factor=factor if opts.robust == "huber" else None, monte_carlo=mc,
-        options=opts)
+        options=opts, coverage=coverage_summary(coverage_dof(s02, st.dof)))
 
 
 def with_options(options: SelfCalOptions, **changes: Any) -> SelfCalOptions:

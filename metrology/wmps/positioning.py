@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from scipy import stats
 
 from metrology._json import jsonable
 from metrology.adjustment.statistics import baarda_critical
@@ -81,6 +82,12 @@ class PositionResult:
     used, rejected (k, t, 2) bool. outlier (k,) bool: some |w| > critical_value after any
     rejection (with 4 planes the bad plane cannot be identified, only flagged).
     chi2 (k,) = sum v^2 / sigma^2, dof (k,) = n_planes - 3, iterations (k,).
+    sigma_dof (k, t, 2): dof of each plane's sigma (inf = exact, NaN = not seen).
+    w_statistic (k, t, 2): the Student-t w before its normal-equivalent transform; w_dof
+        (k, t, 2) its Welch-Satterthwaite dof. ``standardised`` is the normal-equivalent.
+    coverage_dof (k,): effective dof of the point covariance; coverage_factor (k,): k of the
+        ``coverage_probability`` region ``e^T C^-1 e <= k^2`` (3-D, F-based).
+    outlier_rejection: whether planes were rejected (``remove_outliers``).
     """
 
     positions: np.ndarray
@@ -106,11 +113,36 @@ class PositionResult:
     alpha: float
     critical_value: float
     includes_calibration_covariance: bool
+    sigma_dof: np.ndarray | None = None
+    w_statistic: np.ndarray | None = None
+    w_dof: np.ndarray | None = None
+    coverage_dof: np.ndarray | None = None
+    coverage_factor: np.ndarray | None = None
+    coverage_probability: float = 0.95
+    outlier_rejection: bool = False
     notes: tuple[str, ...] = field(default=())
 
     @property
     def ok(self) -> np.ndarray:
         return self.status == "ok"
+
+    def coverage(self) -> dict[str, Any]:
+        """The coverage convention of the point regions (result["coverage"])."""
+        k1 = None
+        if self.coverage_dof is not None:
+            nu = self.coverage_dof
+            k1 = np.full(nu.shape, float(stats.norm.isf((1 - self.coverage_probability) / 2)))
+            fin = np.isfinite(nu) & (nu > 0)
+            k1[fin] = stats.t.isf((1 - self.coverage_probability) / 2, nu[fin])
+            k1[np.isnan(nu)] = np.nan
+        return {"probability": self.coverage_probability, "dimension": 3,
+                "method": "k^2 = 3 F(p; 3, dof), dof by Welch-Satterthwaite over the planes' "
+                          "sigma dof (reference scans, distance term) and the calibration's; "
+                          "covariance with the Kenward-Roger term for estimated weights; "
+                          "k_axis = t(1 - (1 - p) / 2; dof) per coordinate; inf dof -> "
+                          "chi-square / normal",
+                "dof": jsonable(self.coverage_dof), "k": jsonable(self.coverage_factor),
+                "k_axis": jsonable(k1)}
 
     def summary(self) -> dict[str, Any]:
         counts = {s: int(np.sum(self.status == s)) for s in STATUSES}
@@ -146,6 +178,11 @@ class PositionResult:
             "chi2": jsonable(self.chi2),
             "dof": self.dof.tolist(),
             "iterations": self.iterations.tolist(),
+            "sigma_dof": jsonable(self.sigma_dof),
+            "w_statistic": jsonable(self.w_statistic),
+            "w_dof": jsonable(self.w_dof),
+            "outlier_rejection": self.outlier_rejection,
+            "coverage": self.coverage(),
         }
 
 
@@ -345,14 +382,53 @@ class _Stats:
     condition: np.ndarray
     reach_ok: np.ndarray
     finite: np.ndarray
+    w_raw: np.ndarray
+    w_dof: np.ndarray
+    cov_dof: np.ndarray
+
+
+def _satterthwaite(a: np.ndarray, nu: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Welch-Satterthwaite dof of ``sum a_j s_j^2`` with s_j^2 of dof nu_j (inf = exact)."""
+    inv = np.where(np.isfinite(nu) & (nu > 0), 1.0 / np.where(nu > 0, nu, 1.0), 0.0)
+    num = a.sum(axis=axis) ** 2
+    den = (a**2 * inv).sum(axis=axis)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = num / den
+    return np.where(den > 0, out, np.inf)
+
+
+def _t_to_normal(w: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """Normal-equivalent of a Student-t statistic: same tail probability (inf dof: itself)."""
+    fin = np.isfinite(w) & np.isfinite(nu)
+    if not fin.any():
+        return w
+    out = w.copy()
+    a = np.abs(w[fin])
+    out[fin] = np.sign(w[fin]) * stats.norm.isf(stats.t.sf(a, nu[fin]))
+    return out
+
+
+def coverage_factors(dof: np.ndarray, p: float = 0.95, dim: int = 3) -> np.ndarray:
+    """k with ``P(e^T C^-1 e <= k^2) = p``: ``k^2 = dim F(p; dim, dof)`` (chi-square at inf)."""
+    nu = np.asarray(dof, float)
+    k = np.full(nu.shape, np.sqrt(stats.chi2.ppf(p, dim)))
+    fin = np.isfinite(nu) & (nu > 0)
+    k[fin] = np.sqrt(dim * stats.f.ppf(p, dim, nu[fin]))
+    k[np.isnan(nu)] = np.nan
+    return k
 
 
 def _statistics(P: np.ndarray, R: np.ndarray, T: np.ndarray, X: np.ndarray, th: np.ndarray,
                 W: np.ndarray, noise: np.ndarray, used: np.ndarray, Cxi: np.ndarray | None,
-                ev: ModelEval | None = None) -> _Stats:
+                ev: ModelEval | None = None, nu: np.ndarray | None = None,
+                estimated_weights: bool = False, nu_cal: float = np.inf) -> _Stats:
     """Covariances, redundancy numbers, standardised residuals at X (k,3); th etc. (k, m).
 
     ``ev`` is the model at (a negligible GN step from) X when the caller has it.
+    ``nu`` (k, m): dof of each plane's noise sigma (inf = exact). ``estimated_weights``:
+    the estimation weights are 1 / sigma^2 of those same estimated sigmas (then the
+    Kenward-Roger term corrects the covariance, see :func:`position`). ``nu_cal``: dof of
+    the calibration covariance.
     """
     k, m = th.shape
     t = m // 2
@@ -374,10 +450,39 @@ def _statistics(P: np.ndarray, R: np.ndarray, T: np.ndarray, X: np.ndarray, th: 
         cv = var - 2.0 * Hd * var + _quad(cov, J)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     pos = var > 0
+    nu_m = np.full((k, m), np.inf) if nu is None else np.where(used, nu, np.inf)
+    # per-plane contributions M_j = g_j g_j^T W_j^2 s_j^2 to the covariance, g_j = N^-1 J_j
+    g = np.stack([Ninv[:, a, 0, None] * J[0] + Ninv[:, a, 1, None] * J[1]
+                  + Ninv[:, a, 2, None] * J[2] for a in range(3)], axis=-1)  # (k, m, 3)
+    cj = Wf * Wf * var  # (k, m)
+    finite_nu = bool(np.any(np.isfinite(nu_m) & used))
+    if finite_nu and estimated_weights:
+        # Kenward-Roger for estimated weights w_j = 1 / s_j^2 (module docstring of
+        # position): C = N^-1 + sum_j f_j M_j, f_j = 2 / (nu_j - 2) + 2 (1 - 2 h_j) /
+        # (nu_j - 4), i.e. 4 r_j / nu_j to first order, with the moments of nu / chi^2_nu
+        fin = np.isfinite(nu_m)
+        n2 = np.where(fin, np.maximum(nu_m - 2.0, 0.5), np.inf)
+        n4 = np.where(fin, np.maximum(nu_m - 4.0, 0.5), np.inf)
+        fac = np.maximum(2.0 / n2 + 2.0 * (1.0 - 2.0 * Hd) / n4, -1.0)
+        fac = np.where(used, fac, 0.0)
+        cov = cov + np.einsum("km,kma,kmb->kab", fac * cj, g, g)
+        cj_eff = cj * (1.0 + fac)
+    else:
+        cj_eff = cj
     with np.errstate(invalid="ignore", divide="ignore"):
         red = np.where(pos, np.clip(cv / np.where(pos, var, 1.0), 0.0, 1.0), np.nan)
         w = np.where(pos & (red > 1e-10), r / np.sqrt(np.maximum(cv, 1e-300)), np.nan)
         chi2 = np.where(pos, r**2 / np.where(pos, var, 1.0), 0.0).sum(axis=1)
+    w_dof = np.full((k, m), np.inf)
+    if finite_nu:
+        # Var(v_i) = sum_j (I - H)_ij^2 s_j^2 (H = J N^-1 J^T W): Satterthwaite dof per plane
+        for i in range(m):
+            Pi = -np.einsum("ka,kma->km", g[:, i, :], np.stack(J, axis=-1)) * Wf
+            Pi[:, i] += 1.0
+            b = np.where(used, Pi**2 * var, 0.0)
+            w_dof[:, i] = np.where(used[:, i], _satterthwaite(b, nu_m), np.inf)
+    w_raw = w
+    w = _t_to_normal(w, w_dof) if finite_nu else w
     # geometry: unit plane normals G = J * D / |n|
     scale = ev.D / np.linalg.norm(P[..., :3], axis=-1).reshape(1, m)
     GtG = _gram(J, scale * scale, k)
@@ -401,8 +506,33 @@ def _statistics(P: np.ndarray, R: np.ndarray, T: np.ndarray, X: np.ndarray, th: 
         cov_cal = 0.5 * (cov_cal + np.swapaxes(cov_cal, 1, 2))
     reach_ok = np.all(ev.reach | ~used, axis=1)
     finite = np.all(np.isfinite(cov.reshape(k, 9)), axis=1) & np.all(np.isfinite(X), axis=1)
+    # effective dof of the 3-D region: Welch-Satterthwaite of the variance along each
+    # principal axis of C_total (planes' and calibration's shares, each with its dof),
+    # combined as 3 / sum_a 1 / nu_a (a Wishart estimate with nu dof gives nu)
+    Ctot = cov if cov_cal is None else cov + cov_cal
+    cov_dof = np.full(k, np.inf)
+    if finite_nu or (cov_cal is not None and np.isfinite(nu_cal)):
+        ok_c = finite & np.all(np.isfinite(Ctot.reshape(k, 9)), axis=1)
+        Cs = np.where(ok_c[:, None, None], Ctot, np.eye(3))
+        lam_c, V = np.linalg.eigh(Cs)
+        lam_c = np.maximum(lam_c, 1e-300)
+        proj = np.einsum("kab,kma->kmb", V, g) ** 2 / lam_c[:, None, :]  # (k, m, 3)
+        parts = [np.where(used[..., None], proj * cj_eff[..., None], 0.0)]
+        nus = [np.broadcast_to(nu_m[..., None], proj.shape)]
+        if cov_cal is not None:
+            parts.append(np.einsum("kab,kbc,kca->ka", np.swapaxes(V, 1, 2), cov_cal,
+                                   V)[:, None, :] / lam_c[:, None, :])
+            nus.append(np.full((k, 1, 3), nu_cal))
+        # the region's statistic is linear in the weights 1 / s_j^2, i.e. in inverse
+        # chi-squares (relative variance 2 / (nu - 4)): Satterthwaite in nu - 4
+        nu4 = np.maximum(np.concatenate(nus, axis=1) - 4.0, 0.5)
+        nu_ax = _satterthwaite(np.concatenate(parts, axis=1), nu4, axis=1) + 4.0  # (k, 3)
+        with np.errstate(divide="ignore"):
+            cov_dof = 3.0 / np.sum(1.0 / nu_ax, axis=1)
+    cov_dof = np.where(finite, cov_dof, np.nan)
     return _Stats(residuals=r, cov_noise=cov, cov_cal=cov_cal, red=red, w=w, chi2=chi2,
-                  geometry=geometry, condition=condition, reach_ok=reach_ok, finite=finite)
+                  geometry=geometry, condition=condition, reach_ok=reach_ok, finite=finite,
+                  w_raw=w_raw, w_dof=w_dof, cov_dof=cov_dof)
 
 
 # --------------------------------------------------------------------------------------------
@@ -412,7 +542,9 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
              idw_power: float = 2.0, calibration_covariance: bool = True,
              alpha: float = 0.001, remove_outliers: bool = False, max_rejections: int = 1,
              min_planes: int = 4, max_condition: float = 1e4, max_iter: int = 20,
-             tol: float = 1e-5, chunk_size: int = 4096) -> PositionResult:
+             tol: float = 1e-5, chunk_size: int = 4096, sigma_dof: Any = None,
+             weight_uncertainty: bool = True, sigma_growth_per_m: float = 0.0,
+             coverage_probability: float = 0.95) -> PositionResult:
     """Position k receivers from their scan angles.
 
     transmitters: the network (poses global -> transmitter) or a :class:`WmpsCalibration`
@@ -434,6 +566,33 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
         typically < 1e-9 mm), far below any wMPS uncertainty.
     chunk_size: points per vectorised block (memory/cache tuning only; results do not
         depend on it).
+    sigma_dof: degrees of freedom of ``sigma`` (scalar / (t, 2) / (k, t, 2); default inf =
+        exact). With references, the dof come from their scans
+        (:meth:`ReferenceField.dof_at`, with ``sigma_growth_per_m``); a pooled a-posteriori
+        sigma has the pooled dof. ``weight_uncertainty=False`` treats every sigma as exact
+        (the pre-issue-10 behaviour, kept for comparison).
+    coverage_probability: p of the per-point region ``e^T C^-1 e <= k^2`` (result fields
+        ``coverage_dof``, ``coverage_factor``).
+
+    Estimated sigmas (dof nu_j < inf) change three things:
+
+    * the w-test: ``w_i = v_i / sqrt(sum_j (I-H)_ij^2 s_j^2)`` is Student-t with the
+      Welch-Satterthwaite dof of that sum (``w_dof``); ``standardised`` holds its
+      normal-equivalent (same tail probability), so ``|w| > critical_value`` is the t-test at
+      ``alpha`` and every consumer keeps one critical value;
+    * the covariance, when the weights are ``1 / s^2`` of those sigmas (Kenward-Roger):
+      ``N^-1`` from estimated weights is biased low by ``sum_j (2 r_j / nu_j) M_j`` (M_j
+      plane j's contribution, r_j = 1 - h_j its redundancy) and the estimate's real
+      covariance is as much above ``N^-1`` of the true weights, so
+      ``C = N^-1 + sum_j f_j M_j`` with ``f_j = 2 / (nu_j - 2) + 2 (1 - 2 h_j) / (nu_j - 4)``
+      (= 4 r_j / nu_j to first order; the exact mean 1 / (nu - 2) and variance
+      2 / (nu - 4) of the relative weight error of ``nu / chi^2_nu``). Needs nu_j > 4
+      (S >= 6 scans); below, the denominators are clipped and the region under-covers;
+    * the coverage factor: ``k^2 = 3 F(p; 3, nu_eff)``: along each principal axis a of C
+      the planes' (and the calibration covariance's) shares ``a_j`` of the variance give
+      ``nu_a - 4 = (sum a_j)^2 / sum a_j^2 / (nu_j - 4)`` (Welch-Satterthwaite on the inverse
+      chi-squares the region is linear in: it returns nu for one plane), and
+      ``nu_eff = 3 / sum_a 1 / nu_a``.
     """
     if method not in METHODS:
         raise DataError(f"unknown method {method!r}; use one of {', '.join(METHODS)}",
@@ -472,6 +631,8 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
                             "not pass sigma", field="sigma")
     if method == "angle-fixed" and sigma is None:
         raise DataError("method 'angle-fixed' needs per-plane sigma (rad)", field="sigma")
+    if not 0.0 < coverage_probability < 1.0:
+        raise DataError("coverage_probability must be in (0, 1)", field="coverage_probability")
 
     n_planes = used.sum(axis=1)
     status = np.full(k, "ok", dtype="<U16")
@@ -489,13 +650,22 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
 
     # --- noise model and estimation weights ------------------------------------------------
     noise: np.ndarray | None = None
+    nu = np.full((k, m), np.inf)
     if sigma is not None:
         noise = _broadcast_sigma(sigma, k, t).reshape(k, m)
+        if sigma_dof is not None:
+            nu = np.array(np.broadcast_to(np.asarray(sigma_dof, float) if np.ndim(sigma_dof)
+                                          != 2 else np.asarray(sigma_dof, float)[None],
+                                          (k, t, 2))).reshape(k, m)
+            if np.any(np.isnan(nu)) or np.any(nu <= 0):
+                raise DataError("sigma_dof must be > 0 (inf = exact)", field="sigma_dof")
     elif references is not None:
         Xq = np.where(np.isfinite(x_lin), x_lin, 0.0)
         nz, nn = references.sigma_at(Xq, weight_rule, power=idw_power)
         noise = nz.reshape(k, m)
         notes += nn
+        nu = references.dof_at(Xq, weight_rule, power=idw_power,
+                               growth_per_m=sigma_growth_per_m).reshape(k, m)
     if method in ("angle-fixed", "angle-dynamic"):
         assert noise is not None
         W_est = 1.0 / noise**2
@@ -516,7 +686,18 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
     wstd = np.full((k, m), np.nan)
     chi2 = np.full(k, np.nan)
     geom = np.full(k, np.nan)
+    w_raw = np.full((k, m), np.nan)
+    w_dof = np.full((k, m), np.inf)
+    cov_dof = np.full(k, np.nan)
     use_now = used.copy()
+    est_w = method in ("angle-fixed", "angle-dynamic")
+    nu_cal = np.inf
+    if isinstance(transmitters, WmpsCalibration) and Cxi is not None:
+        if transmitters.meta.get("covariance_scaled_by_variance_factor") and \
+                transmitters.dof > 0:
+            nu_cal = float(transmitters.dof)
+        elif transmitters.meta.get("covariance_dof") is not None:
+            nu_cal = float(transmitters.meta["covariance_dof"])
 
     def estimate(idx: np.ndarray, use: np.ndarray, xs: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, ModelEval]:
@@ -541,8 +722,10 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
 
     def stats_into(idx: np.ndarray, noise_f: np.ndarray, ev: ModelEval | None = None) -> None:
         st = _statistics(P, R, T, X[idx], th[idx], W_used[idx], noise_f[idx], use_now[idx],
-                         Cxi, ev)
+                         Cxi, ev, nu=nu[idx] if weight_uncertainty else None,
+                         estimated_weights=est_w, nu_cal=nu_cal)
         resid[idx], red[idx], wstd[idx] = st.residuals, st.red, st.w
+        w_raw[idx], w_dof[idx], cov_dof[idx] = st.w_raw, st.w_dof, st.cov_dof
         chi2[idx], geom[idx], Cn[idx] = st.chi2, st.geometry, st.cov_noise
         cond[idx] = st.condition
         Ct[idx] = st.cov_noise if st.cov_cal is None else st.cov_noise + st.cov_cal
@@ -569,6 +752,7 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
             W_used[ridx] = Wr
             status[ridx[~cvr]] = "no_convergence"
             resid[ridx], red[ridx], wstd[ridx] = np.nan, np.nan, np.nan
+            w_raw[ridx], w_dof[ridx], cov_dof[ridx] = np.nan, np.inf, np.nan
             stats_into(ridx[cvr], noise_f, evr.take(cvr))
 
     if noise is not None:
@@ -579,6 +763,7 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
             solve_chunk(c)
         okp = np.flatnonzero(status == "ok")
         s_pool = np.nan
+        dof_tot = 0
         if okp.size:
             ss = 0.0
             for c in chunks:
@@ -597,6 +782,8 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
             notes.append(f"no noise model given: pooled a-posteriori angle sigma "
                          f"{s_pool:.3e} rad from {okp.size} points")
         noise = np.full((k, m), s_pool)
+        if np.isfinite(s_pool):
+            nu = np.full((k, m), float(dof_tot))
         for c in chunks:
             finish_chunk(c, noise, None)
     noise_out: np.ndarray = noise
@@ -612,6 +799,10 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
     Cn[bad] = np.nan
     Ct[bad] = np.nan
     geom[bad] = np.nan
+    cov_dof[bad] = np.nan
+    if not weight_uncertainty:
+        nu = np.full((k, m), np.inf)
+        notes.append("weight_uncertainty off: sigmas treated as exact")
 
     def sh(a: np.ndarray) -> np.ndarray:
         return a.reshape(k, t, 2)
@@ -622,6 +813,11 @@ def position(transmitters: Sequence[Transmitter] | WmpsCalibration, theta: np.nd
         redundancy=sh(red), sigma=sh(noise_out), weights=sh(np.where(use_now, W_used, 0.0)),
         used=sh(use_now), rejected=sh(rejected), outlier=outlier,
         chi2=np.where(okf, chi2, np.nan), dof=np.maximum(n_used - 3, 0), iterations=iters,
+        sigma_dof=sh(np.where(used, nu, np.nan)), w_statistic=sh(w_raw),
+        w_dof=sh(np.where(np.isfinite(w_raw), w_dof, np.nan)), coverage_dof=cov_dof,
+        coverage_factor=coverage_factors(cov_dof, coverage_probability),
+        coverage_probability=float(coverage_probability),
+        outlier_rejection=bool(remove_outliers),
         method=method,
         weight_rule=weight_rule if (method == "angle-dynamic" or (sigma is None and references
                                                                   is not None)) else None,

@@ -9,6 +9,20 @@ that region's angle noise ``sigma`` (rad). A receiver measured in a region gets
   the global frame, mm) that saw that plane;
 * ``"idw"``: inverse-distance weighting of the *variances*,
   ``sigma^2(X) = sum_r d_r^-p sigma_r^2 / sum_r d_r^-p`` (default p = 2).
+
+Weights are estimates (:meth:`ReferenceField.dof_at`). A sigma from S scans has
+``S - 1`` degrees of freedom (``s^2 ~ sigma^2 chi^2(S-1) / (S-1)``), i.e. a relative standard
+uncertainty ``u_rel = 1 / sqrt(2 (S - 1))``. Carried to a point at distance d (m) from the
+reference it was taken from, the relative uncertainty grows by an explicit model term
+``g`` per metre (``sigma_growth_per_m``, default 0 = the field is taken as constant around
+each reference)::
+
+    u_rel^2(d) = 1 / (2 nu_ref) + (g d)^2,      nu(d) = 1 / (2 u_rel^2(d))
+
+(the GUM's effective dof of an uncertain uncertainty). For "idw" the blend of several
+references' variances gets its dof by Welch-Satterthwaite and d is the distance to the
+nearest reference that saw the plane. ``g`` describes how far the reference's sigma can be
+trusted away from it; it does not bias the sigma itself.
 """
 
 from __future__ import annotations
@@ -195,6 +209,54 @@ class ReferenceField:
             raise DataError(f"unknown weight rule {rule!r} (use 'nearest' or 'idw')",
                             field="weight_rule")
         return out, notes
+
+    def dof_at(self, X: np.ndarray, rule: WeightRule = "nearest", *, power: float = 2.0,
+               growth_per_m: float = 0.0) -> np.ndarray:
+        """Degrees of freedom (k, t, 2) of the sigma that :meth:`sigma_at` gives at X (mm).
+
+        ``n_scans - 1`` of the reference(s) behind each sigma (Welch-Satterthwaite for the
+        "idw" blend), reduced by the distance term ``growth_per_m`` (relative sigma
+        uncertainty per metre, module docstring). ``inf`` = sigma taken as exact.
+        """
+        if not (np.isfinite(growth_per_m) and growth_per_m >= 0):
+            raise DataError("sigma_growth_per_m must be finite and >= 0",
+                            field="sigma_growth_per_m")
+        X = np.asarray(X, float)
+        sig = np.maximum(self.sigma, self.floor)
+        valid = np.isfinite(sig)
+        nu_ref = np.where(valid, np.maximum(self.n_scans - 1, 1), 0).astype(float)
+        Xf = np.where(np.isfinite(X), X, 0.0)
+        dist = np.sqrt(((Xf[:, None, :] - self.positions[None]) ** 2).sum(-1))  # (k, r) mm
+        dd = np.where(valid[None], dist[:, :, None, None], np.inf)  # (k, r, t, 2)
+        near = np.argmin(dd, axis=1)  # (k, t, 2)
+        d_near = np.take_along_axis(dd, near[:, None], axis=1)[:, 0]
+        nu0 = np.take_along_axis(np.broadcast_to(nu_ref[None], dd.shape), near[:, None],
+                                 axis=1)[:, 0]
+        if rule == "idw":
+            if power <= 0:
+                raise DataError("idw power must be > 0", field="idw_power")
+            exact = dist <= 1e-9
+            with np.errstate(divide="ignore"):
+                w = np.where(exact, 0.0, dist ** (-power))
+            w = np.where(exact.any(axis=1)[:, None], exact.astype(float), w)
+            a = w[:, :, None, None] * np.where(valid, sig, 0.0)[None] ** 2  # (k, r, t, 2)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                den = np.where(valid[None], a**2 / np.where(nu_ref > 0, nu_ref, 1.0)[None],
+                               0.0).sum(1)
+                nu_b = a.sum(1) ** 2 / den
+            nu0 = np.where(np.isfinite(nu_b) & (nu_b > 0), nu_b, nu0)
+        elif rule != "nearest":
+            raise DataError(f"unknown weight rule {rule!r} (use 'nearest' or 'idw')",
+                            field="weight_rule")
+        # planes no reference saw: the largest sigma of any reference, with its dof
+        if not valid.all():
+            flat = np.where(valid, sig, -np.inf).reshape(-1)
+            nu_fb = float(nu_ref.reshape(-1)[int(np.argmax(flat))])
+            none = ~valid.any(axis=0)  # (t, 2)
+            nu0 = np.where(none[None], nu_fb, nu0)
+            d_near = np.where(none[None], 0.0, d_near)
+        u2 = 1.0 / (2.0 * nu0) + (growth_per_m * d_near / 1000.0) ** 2
+        return 1.0 / (2.0 * u2)
 
     def to_dict(self) -> dict[str, Any]:
         return {"positions": jsonable(self.positions), "sigma": jsonable(self.sigma),

@@ -80,3 +80,53 @@ def measure_upload(network_id: str, transmitters, rng: np.random.Generator, *,
             {"index": i, "coordinates": p.tolist(), "uncertainty": tracker_sigma}
             for i, p in enumerate(tracker)]
     return pts, body
+
+
+# --- an independent forward model (no metrology.wmps code) for the statistics tests --------
+def independent_network(rng: np.random.Generator, n: int = 4, *, radius: float = 4000.0,
+                        centre=(3000.0, 3000.0), height: float = 1500.0):
+    """n transmitters on a ring: (planes (n, 2, 4), R (n, 3, 3), T (n, 3)), p = R X + T.
+
+    Written from DESIGN.md section 2 only: two fans tilted +-30 deg from the vertical, 90 deg
+    apart on the head, 1.5 / 1 mm off the axis; heading random, levelling errors ~2 mrad.
+    """
+    planes, Rs, Ts = [], [], []
+    for i in range(n):
+        a = 2 * np.pi * i / n + rng.uniform(-0.2, 0.2)
+        c = np.array([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a),
+                      height + rng.uniform(-300, 300)])
+        yaw = rng.uniform(0, 2 * np.pi)
+        rx, ry = rng.normal(0, 2e-3, 2)
+        cz, sz = np.cos(yaw), np.sin(yaw)
+        Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+        Ry = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
+        Rx = np.array([[1, 0, 0], [0, np.cos(rx), -np.sin(rx)], [0, np.sin(rx), np.cos(rx)]])
+        R = Rz @ Ry @ Rx
+        fans = []
+        for tilt, az, off in ((np.radians(30), 0.0, 1.5), (-np.radians(30), np.pi / 2, -1.0)):
+            nrm = np.array([-np.sin(az) * np.cos(tilt), np.cos(az) * np.cos(tilt), np.sin(tilt)])
+            fans.append([*nrm, -off])
+        planes.append(fans)
+        Rs.append(R)
+        Ts.append(-R @ c)
+    return np.array(planes), np.array(Rs), np.array(Ts)
+
+
+def independent_angles(planes: np.ndarray, R: np.ndarray, T: np.ndarray, X: np.ndarray
+                       ) -> np.ndarray:
+    """Noise-free scan angles (k, t, 2) in [0, 2 pi) of points X (k, 3).
+
+    ``[a b c] R_z(theta) p + d = 0`` with p = R X + T: ``u cos + v sin = -(c z + d)``,
+    u = a x + b y, v = b x - a y; written as ``rho cos(theta - psi)`` (psi = atan2(v, u)),
+    the physical crossing (the fan side, dF/dtheta = -rho sin(theta - psi) > 0) is
+    ``theta = psi - arccos(-(c z + d) / rho)``.
+    """
+    p = np.einsum("tij,kj->kti", R, X) + T[None]  # (k, t, 3)
+    x, y, z = p[..., 0:1], p[..., 1:2], p[..., 2:3]
+    a, b, c, d = (planes[None, :, :, n] for n in range(4))
+    u, v = a * x + b * y, b * x - a * y
+    rho = np.hypot(u, v)
+    q = -(c * z + d) / rho
+    if np.any(np.abs(q) >= 1):
+        raise ValueError("a receiver outside a fan's reach")
+    return np.mod(np.arctan2(v, u) - np.arccos(q), 2 * np.pi)

@@ -149,8 +149,11 @@ def rejected_table(result: Mapping[str, Any]) -> dict[str, Any]:
 
 def parameter_sigma_check(names: Sequence[str], sig: np.ndarray | None, limit: float, *,
                            selector, label: str, extra: Mapping[str, Any] | None = None,
-                           plots: Sequence[str] = ("sigmas",), source: str = ""
-                           ) -> dict[str, Any]:
+                           plots: Sequence[str] = ("sigmas",), source: str = "",
+                           coverage: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Largest selected parameter sigma against ``limit``.  With ``coverage`` (a result's
+    coverage statement) the details also give that parameter's 95 % expanded uncertainty
+    k_1d sigma (k_1d = t(0.975; dof)) and the coverage convention."""
     if sig is None or not len(names) or len(names) != sig.size:
         return not_applicable("parameter_sigmas", "no parameter covariance in the result",
                               unit="mm", comparison="<=", threshold=limit)
@@ -167,6 +170,9 @@ def parameter_sigma_check(names: Sequence[str], sig: np.ndarray | None, limit: f
                "n_over": int(np.sum(vals > limit)), "checked": label, **(extra or {})}
     if source:
         details["source"] = source
+    if coverage and num(coverage.get("k_1d")) is not None:
+        details["expanded_95"] = float(np.nanmax(vals)) * float(coverage["k_1d"])
+        details.update(coverage_details({"coverage": coverage}))
     return compare("parameter_sigmas", float(np.nanmax(vals)), limit, unit="mm",
                    what=f"largest {label} sigma ({names[k]})", details=details, plots=plots)
 
@@ -195,6 +201,25 @@ def mc_check(result: Mapping[str, Any], tol: Mapping[str, Any], names: Sequence[
                    details=details, plots=["sigmas"])
 
 
+#: how E_n is formed (docs/DESIGN.md, "Coverage convention")
+EN_CONVENTION = (
+    "E_n = sqrt(e^T C^-1 e) / k, e = measured - known, C the covariance of the difference "
+    "(s0^2-scaled measurement covariance + reference uncertainty), k^2 = 3 F(0.95; 3, dof) "
+    "with the Welch-Satterthwaite dof of C (chi-square 2.796 when the dof is infinite): a "
+    "correct covariance gives E_n <= 1 at 95 % of points. U = k times the standard "
+    "uncertainty along the error; dof empty = infinite (a-priori covariance).")
+
+
+def coverage_details(result: Mapping[str, Any]) -> dict[str, Any]:
+    """The coverage statement of an engine result (``coverage``: probability, dof, method,
+    k_1d / k_3d) for a check's details or a report's notes; {} if the result has none."""
+    cov = result.get("coverage")
+    if not isinstance(cov, Mapping):
+        return {}
+    keys = ("probability", "dof", "calibration_dof", "method", "k_1d", "k_2d", "k_3d")
+    return {f"coverage_{k}": cov[k] for k in keys if k in cov}
+
+
 def reference_check(refs: Sequence[Mapping[str, Any]] | None, tol: Mapping[str, Any],
                     why_none: str) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """E_n = |error| / U at reference points -> (check, table)."""
@@ -211,6 +236,8 @@ def reference_check(refs: Sequence[Mapping[str, Any]] | None, tol: Mapping[str, 
                      "dz": num(e[2]) if e is not None and e.size == 3 else None,
                      "error_norm": num(r.get("error_norm")),
                      "expanded_uncertainty": num(r.get("expanded_uncertainty")),
+                     "coverage_factor": num(r.get("coverage_factor")),
+                     "dof": num(r.get("dof")),
                      "en": en, "pass": None if en is None else en <= tol["max_en"]})
     ens = [r["en"] for r in rows if r["en"] is not None]
     worst = max(rows, key=lambda r: -1 if r["en"] is None else r["en"])
@@ -218,17 +245,20 @@ def reference_check(refs: Sequence[Mapping[str, Any]] | None, tol: Mapping[str, 
     details = {"n_reference_points": len(rows), "worst_point": worst["id"],
                "max_error": max(errs) if errs else None,
                "n_failed": sum(1 for r in rows if r["pass"] is False),
-               "n_without_en": sum(1 for r in rows if r["en"] is None)}
+               "n_without_en": sum(1 for r in rows if r["en"] is None),
+               "coverage": EN_CONVENTION}
     table = {"id": "reference_points", "title": "Reference points: error = measured − known",
              "columns": [{"key": "id", "label": "Point"},
                          {"key": "dx", "label": "Δx", "unit": "mm"},
                          {"key": "dy", "label": "Δy", "unit": "mm"},
                          {"key": "dz", "label": "Δz", "unit": "mm"},
                          {"key": "error_norm", "label": "|e|", "unit": "mm"},
-                         {"key": "expanded_uncertainty", "label": "U (k=2)", "unit": "mm"},
+                         {"key": "expanded_uncertainty", "label": "U (95 %)", "unit": "mm"},
+                         {"key": "coverage_factor", "label": "k (3-D, 95 %)"},
+                         {"key": "dof", "label": "dof"},
                          {"key": "en", "label": "E_n"}, {"key": "pass", "label": "Pass"}],
              "rows": rows, "total_rows": len(rows),
-             "note": "E_n = |e| / U, U the expanded (k = 2) uncertainty of the difference."}
+             "note": EN_CONVENTION}
     c = compare("reference_points", max(ens) if ens else None, tol["max_en"], what="max E_n",
                 details=details, plots=["reference"], missing_reason="no reference point has "
                 "an expanded uncertainty, E_n cannot be formed")

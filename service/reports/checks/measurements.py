@@ -110,6 +110,9 @@ def worst_points_table(result: Mapping[str, Any], geom: np.ndarray | None, ok: n
     if pts is None:
         return None
     k = pts.shape[0]
+    r95 = arr(result.get("radius_95"), 1)
+    if r95 is not None and r95.size != k:
+        r95 = None
     ids = result.get("point_ids") or result.get("receiver_ids") or [None] * k
     order = np.arange(k)
     if geom is not None and geom.size == k:
@@ -123,20 +126,31 @@ def worst_points_table(result: Mapping[str, Any], geom: np.ndarray | None, ok: n
         rows.append({"point": ids[i] if ids[i] is not None else f"#{i}", "index": i,
                      "x": num(pts[i, 0]), "y": num(pts[i, 1]), "z": num(pts[i, 2]),
                      "u3d": s3, "geometry": num(geom[i]) if geom is not None and geom.size == k
-                     else None})
+                     else None, **({"radius_95": num(r95[i])} if r95 is not None else {})})
     return {"id": "worst_points", "title": f"Points with the largest {label}",
             "columns": [{"key": "point", "label": "Point"}, {"key": "index", "label": "Row"},
                         *({"key": ax, "label": ax, "unit": "mm"} for ax in "xyz"),
                         {"key": "u3d", "label": "u_3D = √tr C", "unit": "mm"},
+                        *([{"key": "radius_95", "label": "95 % ellipsoid, largest semi-axis",
+                            "unit": "mm"}] if r95 is not None else []),
                         {"key": "geometry", "label": label}],
             "rows": rows, "total_rows": int(ok.sum()),
             "note": f"{len(rows)} of {int(ok.sum())} solved points, largest {label} first; "
-                    "all points are in the job result."}
+                    "all points are in the job result."
+                    + (" 95 % ellipsoid: k^2 = 3 F(0.95; 3, dof), dof of the point's "
+                       "covariance (Welch-Satterthwaite: length noise a-priori, calibration "
+                       "with its dof)." if r95 is not None else "")}
 
 
-def u3d_summary(cov: np.ndarray | None, ok: np.ndarray) -> dict[str, Any]:
+def u3d_summary(cov: np.ndarray | None, ok: np.ndarray, radius_95: np.ndarray | None = None
+                ) -> dict[str, Any]:
+    """Median / max u_3D = sqrt(tr C) of the solved points; with ``radius_95`` (k,) also the
+    largest 95 % ellipsoid semi-axis (``max_radius_95``)."""
     if cov is None or cov.shape[0] != ok.size or not ok.any():
         return {}
     u = np.sqrt(np.clip(np.trace(cov[ok], axis1=1, axis2=2), 0, None))
-    return {"median_u3d": num(np.nanmedian(u)), "max_u3d": num(np.nanmax(u))}
+    out = {"median_u3d": num(np.nanmedian(u)), "max_u3d": num(np.nanmax(u))}
+    if radius_95 is not None and radius_95.shape == ok.shape:
+        out["max_radius_95"] = num(np.nanmax(radius_95[ok]))
+    return out
 

@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
+
+from metrology.adjustment.coverage import (
+    PROBABILITY,
+    coverage_factor,
+    coverage_factors,
+    effective_dof,
+)
 
 
 def readings(rows, scale: float = 1.0) -> np.ndarray:
@@ -18,20 +24,31 @@ def content_seed(session_sha256: str, given: int | None) -> int:
 
 
 def reference_checks(points: np.ndarray, covariances: np.ndarray, refs, scale: float,
-                     ids: list[str] | None = None) -> list[dict]:
+                     ids: list[str] | None = None, *, dof=None, dof_axes=None) -> list[dict]:
     """Errors against independently known points, with E_n = |error| / expanded uncertainty.
 
-    The difference e = measured - reference (mm) has covariance C = C_measured + u_ref^2 I.
-    ``en`` is the 3-D figure: the Mahalanobis length sqrt(e^T C^-1 e) over k = 2.796, the
-    coverage factor of a 95 % region in 3 dimensions, so a correct covariance gives
-    en <= 1 for 95 % of points (a k = 2 figure along the error direction would flag about a
-    quarter of them). ``en_axes`` are the per-coordinate figures |e_i| / (2 sqrt(C_ii)).
-    ``expanded_uncertainty`` is k sqrt(e^T C e / |e|^2), the 95 % size along the error.
+    Coverage convention (docs/DESIGN.md, "Coverage convention"): 95 %, with factors that
+    account for the dof of the covariance's variance factor.  The difference
+    e = measured - reference (mm) has covariance C = C_measured + u_ref^2 I; the reference's
+    u_ref is taken as exactly known (infinite dof), the measured covariance has ``dof``
+    (per point (k,) or scalar; None / inf: a-priori covariance), so C has the
+    Welch-Satterthwaite dof nu = 3 f / tr((C^-1 C_measured)^2).
+
+    ``en`` is the 3-D figure: the Mahalanobis length sqrt(e^T C^-1 e) over
+    k_3d = sqrt(3 F(0.95; 3, nu)) (chi-square 2.796 at infinite nu), so a correct
+    covariance gives en <= 1 for 95 % of points. ``en_axes`` are the per-coordinate figures
+    |e_i| / (t(0.975; nu_i) sqrt(C_ii)), nu_i = f_i (C_ii / C_measured,ii)^2 with f_i from
+    ``dof_axes`` (k, 3) (default ``dof``). ``expanded_uncertainty`` is
+    k_3d sqrt(e^T C e / |e|^2), the 95 % size along the error.  Each row states its
+    ``coverage_factor`` (k_3d), ``coverage_factors_axes`` and ``dof`` (None = infinite).
     """
-    k3 = float(np.sqrt(stats.chi2.ppf(0.95, 3)))
+    k = len(points)
+    f3 = np.broadcast_to(np.asarray(np.inf if dof is None else dof, float), (k,))
+    fa = (np.broadcast_to(f3[:, None], (k, 3)) if dof_axes is None
+          else np.broadcast_to(np.asarray(dof_axes, float), (k, 3)))
     out = []
     for r in refs:
-        p, c = points[r.index], covariances[r.index]
+        p, c = points[r.index], np.asarray(covariances[r.index], float)
         truth = np.asarray(r.coordinates, float) * scale
         e = p - truth
         norm = float(np.linalg.norm(e))
@@ -41,14 +58,26 @@ def reference_checks(points: np.ndarray, covariances: np.ndarray, refs, scale: f
                         "error_norm": None, "expanded_uncertainty": None, "en": None,
                         "en_axes": None, "note": "point not solved"})
             continue
+        fi = float(f3[r.index]) if np.isfinite(f3[r.index]) and f3[r.index] > 0 else None
+        nu = effective_dof(cov, [(c, fi)])
+        k3 = coverage_factor(PROBABILITY, 3, nu)
+        ci, ti = np.diag(c), np.diag(cov)
+        fai = np.asarray(fa[r.index], float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nu_ax = np.where(np.isfinite(fai) & (fai > 0) & (ci > 0),
+                             fai * (ti / np.where(ci > 0, ci, 1.0)) ** 2, np.inf)
+        k_ax = coverage_factors(PROBABILITY, 1, nu_ax)
         maha = float(np.sqrt(e @ np.linalg.solve(cov, e)))
         u_dir = float(np.sqrt(e @ cov @ e / norm**2)) if norm > 0 else float(
             np.sqrt(np.trace(cov) / 3))
         out.append({"index": r.index, "id": ids[r.index] if ids else None,
                     "error": e.tolist(), "error_norm": norm,
                     "expanded_uncertainty": k3 * u_dir, "coverage_factor": k3,
+                    "coverage_factors_axes": k_ax.tolist(),
+                    "dof": nu if np.isfinite(nu) else None,
+                    "coverage_probability": PROBABILITY,
                     "en": maha / k3,
-                    "en_axes": (np.abs(e) / (2.0 * np.sqrt(np.diag(cov)))).tolist()})
+                    "en_axes": (np.abs(e) / (k_ax * np.sqrt(ti))).tolist()})
     return out
 
 

@@ -266,6 +266,32 @@ class ReceiverObservation(Strict):
     control_point: ControlPoint | None = None
 
 
+SigmaPair = tuple[PositiveFinite | None, PositiveFinite | None]
+
+
+class OrientationReceiver(Strict):
+    """A receiver of an orientation session: one scan (``angles``) or repeated scans."""
+
+    id: Identifier
+    angles: list[AnglePair] | None = Field(
+        None, description="One scan per transmitter: [plane 0, plane 1]. Give this or scans.")
+    scans: list[list[AnglePair]] | None = Field(
+        None, min_length=1, max_length=10_000,
+        description="Repeated scans of the receiver standing still: [scan][transmitter]. "
+                    "Their circular mean is the observation, with sigma / sqrt(n seen).")
+    sigma: list[SigmaPair] | None = Field(
+        None, description="Per transmitter and plane: the angle noise of one scan (k=1, "
+                          "angle units), overriding data.sigma_angle; null = the default.")
+    control_point: ControlPoint | None = None
+
+    @model_validator(mode="after")
+    def _one_of(self) -> OrientationReceiver:
+        if (self.angles is None) == (self.scans is None):
+            raise PydanticCustomError("missing", "receiver {id!r}: give either angles or "
+                                      "scans", {"id": self.id})
+        return self
+
+
 class ScaleBar(Strict):
     receiver_a: Identifier
     receiver_b: Identifier
@@ -275,9 +301,10 @@ class ScaleBar(Strict):
 
 class WmpsOrientationData(Strict):
     transmitters: list[TransmitterIn] = Field(min_length=1, max_length=64)
-    receivers: list[ReceiverObservation] = Field(min_length=1, max_length=MAX_TARGETS)
+    receivers: list[OrientationReceiver] = Field(min_length=1, max_length=MAX_TARGETS)
     scale_bars: list[ScaleBar] = Field(default_factory=list, max_length=10_000)
-    sigma_angle: PositiveFinite = Field(description="Scan-angle noise (k=1), angle units.")
+    sigma_angle: PositiveFinite = Field(description="Scan-angle noise of one scan (k=1), "
+                                        "angle units; receivers[].sigma overrides it.")
     alpha: Annotated[float, Field(gt=0, lt=0.5)] = 0.001
 
     @model_validator(mode="after")
@@ -285,7 +312,12 @@ class WmpsOrientationData(Strict):
         _unique_ids([t.id for t in self.transmitters], "transmitters")
         _unique_ids([r.id for r in self.receivers], "receivers")
         t = len(self.transmitters)
-        _check_rows([r.angles for r in self.receivers], t, "transmitter", "receivers[].angles")
+        _check_rows([r.angles for r in self.receivers if r.angles is not None], t,
+                    "transmitter", "receivers[].angles")
+        _check_rows([r.sigma for r in self.receivers if r.sigma is not None], t,
+                    "transmitter", "receivers[].sigma")
+        for r in self.receivers:
+            _check_rows(r.scans, t, "transmitter", f"receivers[{r.id}].scans")
         ids = {r.id for r in self.receivers}
         for k, bar in enumerate(self.scale_bars):
             for end in (bar.receiver_a, bar.receiver_b):
@@ -314,6 +346,16 @@ class WmpsMeasureData(Strict):
         None, description="Angle noise for unweighted solutions; default from references."
     )
     reference_points: list[ReferencePoint] = Field(default_factory=list, max_length=10_000)
+    reject_planes: bool = Field(True, description="Reject the plane with the largest |w| "
+                                "above the critical value and re-solve (points with >= 5 "
+                                "planes); false = test and flag only.")
+    alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(
+        0.001, description="Level of the per-plane w-test (Student-t with the dof of the "
+                           "estimated sigmas).")
+    sigma_growth_per_m: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = Field(
+        0.0, description="Relative standard uncertainty added to a reference's sigma per "
+                         "metre of distance from it (model term of the weights' uncertainty; "
+                         "0 = sigma field constant around each reference).")
 
     @model_validator(mode="after")
     def _shapes(self) -> WmpsMeasureData:
@@ -326,6 +368,65 @@ class WmpsMeasureData(Strict):
         if len({r.position is None for r in self.references}) > 1:
             raise PydanticCustomError("mixed", "give every reference position or none", {})
         _unique_ids([r.id for r in self.receivers], "receivers")
+        return self
+
+
+class ImportedPose(Strict):
+    """Global -> transmitter, p = R X + T: R as a rotation vector or a 3x3 matrix."""
+
+    rotation_vector: Vec3 | None = Field(None, description="Angle units.")
+    rotation_matrix: tuple[Vec3, Vec3, Vec3] | None = Field(None, description="Rows of R.")
+    translation: Vec3 = Field(description="T, length units.")
+
+    @model_validator(mode="after")
+    def _one_of(self) -> ImportedPose:
+        if (self.rotation_vector is None) == (self.rotation_matrix is None):
+            raise PydanticCustomError("missing", "give rotation_vector or rotation_matrix", {})
+        return self
+
+
+Row6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
+
+
+class ImportedTransmitter(Strict):
+    id: Identifier
+    planes: tuple[Plane, Plane] = Field(description="(a, b, c, d) of both fans at scan angle 0.")
+    pose: ImportedPose
+    covariance: tuple[Row6, Row6, Row6, Row6, Row6, Row6] | None = Field(
+        None, description="6x6 covariance of (rot_x, rot_y, rot_z, T_x, T_y, T_z): a left "
+                          "rotation vector (R = Exp(delta) R_hat, angle units) and T (length "
+                          "units).")
+
+
+class CalibrationSource(Strict):
+    vendor: Annotated[str, Field(min_length=1, max_length=200)]
+    certificate_id: Annotated[str, Field(min_length=1, max_length=200)]
+    calibrated_at: str | None = Field(None, max_length=64)
+    note: str | None = Field(None, max_length=2000)
+
+
+class WmpsImportData(Strict):
+    transmitters: list[ImportedTransmitter] = Field(min_length=1, max_length=64)
+    covariance: list[list[Finite]] | None = Field(
+        None, description="Full (6t x 6t) covariance, transmitters in order, rows as in "
+                          "transmitters[].covariance; excludes per-transmitter covariances.")
+    covariance_dof: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="Degrees of freedom of the covariance (null = taken as known).")
+    source: CalibrationSource
+    datum: Annotated[str, Field(min_length=1, max_length=500)] = "vendor calibration frame"
+
+    @model_validator(mode="after")
+    def _shapes(self) -> WmpsImportData:
+        _unique_ids([t.id for t in self.transmitters], "transmitters")
+        n = 6 * len(self.transmitters)
+        if self.covariance is not None:
+            if any(t.covariance is not None for t in self.transmitters):
+                raise PydanticCustomError("mixed", "give the full covariance or per-"
+                                          "transmitter covariances, not both", {})
+            _check_rows(self.covariance, n, "pose parameter", "covariance")
+            if len(self.covariance) != n:
+                raise PydanticCustomError("shape", "covariance has {got} rows, expected {want}",
+                                          {"got": len(self.covariance), "want": n})
         return self
 
 
@@ -357,12 +458,18 @@ class WmpsMeasureSession(SessionMeta):
     data: WmpsMeasureData
 
 
+class WmpsImportSession(SessionMeta):
+    kind: Literal["wmps.import"]
+    data: WmpsImportData
+
+
 SessionUpload = Annotated[
     MultilaterationSelfCalSession
     | MultilaterationMeasureSession
     | MultilaterationPlanSession
     | WmpsOrientationSession
-    | WmpsMeasureSession,
+    | WmpsMeasureSession
+    | WmpsImportSession,
     Field(discriminator="kind"),
 ]
 
@@ -372,4 +479,5 @@ SESSION_KINDS = {
     "multilateration.plan": "multilateration",
     "wmps.orientation": "wmps",
     "wmps.measure": "wmps",
+    "wmps.import": "wmps",
 }

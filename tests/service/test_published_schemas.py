@@ -21,6 +21,7 @@ def test_upload_schema_rejects_what_the_api_rejects():
     assert schema["discriminator"]["propertyName"] == "kind"
     kinds = set(schema["discriminator"]["mapping"])
     assert kinds == {"multilateration.selfcal", "multilateration.measure",
-                     "multilateration.plan", "wmps.orientation", "wmps.measure"}
+                     "multilateration.plan", "wmps.orientation", "wmps.measure",
+                     "wmps.import"}
     selfcal = schema["$defs"]["MultilaterationSelfCalData"]
     assert selfcal["additionalProperties"] is False and "lengths" in selfcal["required"]

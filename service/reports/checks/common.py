@@ -45,7 +45,8 @@ KIND_TITLES = {"multilateration.selfcal": "Multilateration self-calibration",
                "multilateration.measure": "Multilateration measurement",
                "multilateration.plan": "Multilateration layout plan",
                "wmps.orientation": "wMPS orientation calibration",
-               "wmps.measure": "wMPS measurement"}
+               "wmps.measure": "wMPS measurement",
+               "wmps.import": "wMPS import of known transmitter poses"}
 
 
 def arr(x: Any, dims: int | None = None) -> np.ndarray | None:

@@ -183,3 +183,53 @@ def _weights_table(result: Mapping[str, Any]) -> dict[str, Any] | None:
             "rows": rows, "total_rows": len(rows),
             "note": f"weight rule: {result.get('weight_rule') or 'none'}"}
 
+
+
+def import_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mapping[str, Any]
+                  ) -> tuple[list, list, dict, list]:
+    """Imported transmitter poses (``wmps.import``): nothing is adjusted here, so only the
+    stated uncertainties can be judged; the review of the version decides the rest."""
+    cal = result.get("calibration") or {}
+    src = result.get("source") or {}
+    why = (f"poses imported from {src.get('vendor', '?')} (certificate "
+           f"{src.get('certificate_id', '?')}); nothing is adjusted")
+    checks = [not_applicable("convergence", why),
+              not_applicable("global_test", f"{why}: no residuals"),
+              not_applicable("max_standardised_residual", f"{why}: no residuals"),
+              not_applicable("outlier_rejections", f"{why}: no observations")]
+    names = list(cal.get("parameter_names") or [])
+    cov = arr(cal.get("covariance"), 2)
+    sig = sigmas_from({"covariance": cov, "parameter_sigmas": result.get("parameter_sigmas")})
+    missing = list(result.get("transmitters_without_covariance") or [])
+    if not result.get("covariance_given"):
+        checks.append(check("parameter_sigmas", "warn", value=None, comparison="<=",
+                            threshold=tol["max_parameter_sigma"], unit="mm",
+                            reason="no covariance was imported: measurements with this "
+                            "version carry no calibration uncertainty"))
+    else:
+        checks.append(parameter_sigma_check(names, sig, tol["max_parameter_sigma"],
+                                             label="transmitter translation",
+                                             selector=lambda n: ".T_" in n))
+        if missing:
+            checks[-1]["status"] = "warn" if checks[-1]["status"] == "pass" else \
+                checks[-1]["status"]
+            checks[-1]["reason"] = (f"no covariance for {', '.join(missing)}: "
+                                    "their calibration uncertainty is not carried")
+    checks.append(not_applicable("geometry", f"{why}: no receivers"))
+    checks.append(not_applicable("monte_carlo", why))
+    checks.append(not_applicable("reference_points", "an import has no reference points; "
+                                 "check the version with a wmps.measure session"))
+    ids = list(cal.get("transmitter_ids") or result.get("transmitter_ids") or [])
+    trs = cal.get("transmitters") or []
+    tables = [transmitters_table(trs, ids, cov, "Imported transmitter poses (centre in the "
+                                 "global frame)", "centre = −Rᵀ T; σ from the imported "
+                                 "covariance."),
+              parameter_table(names, arr(result.get("parameters"), 1), sig, None,
+                              title="Pose parameters",
+                              unit_of=lambda n: "rad" if ".rot_" in n else "mm")]
+    summary = {"n_transmitters": len(trs), "source_vendor": src.get("vendor"),
+               "source_certificate_id": src.get("certificate_id"),
+               "covariance_given": result.get("covariance_given"),
+               "covariance_dof": result.get("covariance_dof"),
+               "datum": cal.get("datum")}
+    return checks, tables, summary, list(result.get("notes") or [])

@@ -26,7 +26,8 @@ KINDS = {"multilateration.selfcal": multilateration.selfcal_checks,
          "multilateration.measure": multilateration.measurement_checks,
          "multilateration.plan": multilateration.plan_checks,
          "wmps.orientation": wmps.orientation_checks,
-         "wmps.measure": wmps.measurement_checks}
+         "wmps.measure": wmps.measurement_checks,
+         "wmps.import": wmps.import_checks}
 
 
 def normalise(kind: str, result: Mapping[str, Any]) -> dict[str, Any]:

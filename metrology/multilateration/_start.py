@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Iterator
 from functools import lru_cache
@@ -176,22 +177,35 @@ def to_frame(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
     return (X - t) @ R.T
 
 
-def restart_layouts(prob: Problem, S0: np.ndarray | None, H0: np.ndarray | None,
-                     opts: SelfCalOptions, rng: np.random.Generator
-                     ) -> tuple[np.ndarray, np.ndarray | None, list[str]]:
-    """Alternative start layouts (B, n, 3) in the 321 frame, home starts (B, 3) (NaN =
-    estimate) and labels.
+#: perturbation scales (x the layout's extent) of the later restart rounds
+_RESTART_SCALES = (0.05, 0.2, 0.4, 0.7)
 
-    With a nominal layout: its out-of-plane stations mirrored (home kept, or estimated),
-    the nominal with the home estimated, and random perturbations (10 % of the extent).
-    Without one: random non-coplanar layouts scaled to the span of the lengths.
+
+def restart_layouts(prob: Problem, S0: np.ndarray | None, H0: np.ndarray | None,
+                     opts: SelfCalOptions, rng: np.random.Generator, round_: int = 0
+                     ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Alternative start layouts (B, n, 3) in the 321 frame, home starts (B, 3) (NaN =
+    estimate with the stations held fixed, several candidates) and labels, for restart
+    round ``round_`` (0, 1, ...; a round is only asked for when none before it found a
+    plausible solution). The targets are trilaterated from each start.
+
+    With a nominal layout, round 0: its out-of-plane stations mirrored (home kept, or
+    estimated), the nominal with the home estimated, and ``multistart`` random
+    perturbations (10 % of the extent). Rounds >= 1: ``4 x multistart`` random
+    perturbations at 5, 20, 40 and 70 % of the extent; with a given home point, half of
+    them keep it (perturbed by half that scale) and mirror the out-of-plane stations at
+    random (the relative side of the stations and the home point is what a wrong
+    minimum gets wrong), the others estimate it; with more than one out-of-plane station,
+    single stations are also mirrored at random.
+    Without a nominal: random non-coplanar layouts scaled to the span of the lengths
+    (``4 x multistart`` per round).
     """
     n = prob.n
     lays: list[np.ndarray] = []
     homes: list[np.ndarray] = []
     labels: list[str] = []
     nan3 = np.full(3, np.nan)
-    if S0 is not None:
+    if S0 is not None and round_ == 0:
         Sm = S0.copy()
         Sm[:, 2] *= -1
         if H0 is not None:
@@ -211,6 +225,37 @@ def restart_layouts(prob: Problem, S0: np.ndarray | None, H0: np.ndarray | None,
             lays.append(to_frame(R, t, P))
             homes.append(nan3)
             labels.append(f"random perturbation {k + 1}")
+    elif S0 is not None:
+        _spread, extent = out_of_plane_spread(S0)
+        count = 4 * max(opts.multistart, 1)
+        for k in range(count):
+            scale = _RESTART_SCALES[k % len(_RESTART_SCALES)]
+            P = S0 + rng.uniform(-scale, scale, S0.shape) * extent
+            try:
+                R, t = frame_321(P)
+            except GeometryError:
+                continue
+            Q = to_frame(R, t, P)
+            label = f"round {round_ + 1}, perturbation {k + 1} ({scale:.0%} of the extent)"
+            flip = rng.random(n) < 0.5
+            flip[:3] = False
+            if H0 is not None and (k // len(_RESTART_SCALES)) % 2 == 0:
+                if flip[3:].any():
+                    Q[flip, 2] *= -1
+                    label += ", stations " + ", ".join(str(i + 1) for i in np.flatnonzero(
+                        flip)) + " mirrored"
+                h = H0 + rng.uniform(-0.5 * scale, 0.5 * scale, 3) * extent
+                homes.append(to_frame(R, t, h))  # H0 is in the frame of S0, as P
+                label += ", home point perturbed"
+            else:
+                if n > 4 and flip[3:].any() and not flip[3:].all():
+                    Q[flip, 2] *= -1
+                    label += ", stations " + ", ".join(str(i + 1) for i in np.flatnonzero(
+                        flip)) + " mirrored"
+                homes.append(nan3)
+                label += ", home point estimated"
+            lays.append(Q)
+            labels.append(label)
     else:
         yv = np.where(prob.valid[:, :n], prob.y[:, :n], np.nan)
         span = float(np.nanmax(np.nanmax(yv, axis=0) - np.nanmin(yv, axis=0)))
@@ -218,6 +263,7 @@ def restart_layouts(prob: Problem, S0: np.ndarray | None, H0: np.ndarray | None,
             span = max(span, float(np.nanmax(np.where(prob.valid[:, n:], prob.y[:, n:],
                                                       np.nan))))
         scale = 1.2 * span
+        base = max(opts.multistart, 1) * 4 * round_
         for k in range(max(opts.multistart, 1) * 4):
             P = rng.uniform(-1, 1, (n, 3)) * scale
             try:
@@ -229,8 +275,26 @@ def restart_layouts(prob: Problem, S0: np.ndarray | None, H0: np.ndarray | None,
                 continue
             lays.append(Q)
             homes.append(nan3)
-            labels.append(f"random layout {k + 1}")
+            labels.append(f"random layout {base + k + 1}")
+    if not lays:
+        return np.zeros((0, n, 3)), np.zeros((0, 3)), []
     return np.stack(lays), np.stack(homes), labels
+
+
+def content_seed(*arrays: object) -> int:
+    """A 63-bit seed from the bytes of the given arrays (SHA-256; None, NaN and -0.0
+    canonicalised): the same session's data give the same random restarts and Monte
+    Carlo draws on every run."""
+    h = hashlib.sha256(b"lvmcal.selfcal.v1")
+    for a in arrays:
+        if a is None:
+            h.update(b"|none")
+            continue
+        x = np.asarray(a, dtype=float)
+        x = np.where(np.isnan(x), np.nan, x) + 0.0  # one NaN pattern, -0.0 -> 0.0
+        h.update(f"|{x.shape}".encode())
+        h.update(np.ascontiguousarray(x, dtype="<f8").tobytes())
+    return int.from_bytes(h.digest()[:8], "little") >> 1
 
 
 def robust_s0(prob: Problem, r: np.ndarray, w: np.ndarray, dof: int) -> np.ndarray:
@@ -273,3 +337,4 @@ def assess_fast(prob: Problem, fit: FastFit, w: np.ndarray, m: int, label: str,
     return ok, {"start": label, "status": int(fit.status), "iterations": int(fit.iterations),
                 "cost": float(fit.cost), "variance_factor": float(fit.cost) / max(dof, 1),
                 "robust_s0": rs0, "accepted": bool(ok)}
+

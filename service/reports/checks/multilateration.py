@@ -13,6 +13,7 @@ import numpy as np
 
 from service.reports.checks.adjustment import (
     convergence_check,
+    coverage_details,
     global_test_check,
     mc_check,
     parameter_sigma_check,
@@ -65,7 +66,8 @@ def selfcal_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mappi
              and sig.size == len(names) else None}
     checks.append(parameter_sigma_check(
         names, sig, tol["max_parameter_sigma"], label="station coordinate",
-        selector=lambda n: (station_index(n) or (0, 0))[0] > 0, extra=extra))
+        selector=lambda n: (station_index(n) or (0, 0))[0] > 0, extra=extra,
+        coverage=result.get("coverage")))
     checks.append(selfcal_geometry_check(_pdop_of(result, "targets"), tol["max_pdop"]))
     checks.append(integrity_check(result))
     checks.append(mc_check(result, tol, names))
@@ -85,7 +87,8 @@ def selfcal_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: Mappi
                "dof": result.get("dof"), "iterations": result.get("iterations"),
                "datum": dt.get("description") or dt.get("type"),
                "max_standardised_residual": num(result.get("max_standardised_residual")),
-               "n_rejected": len(result.get("rejected") or [])}
+               "n_rejected": len(result.get("rejected") or []),
+               **coverage_details(result)}
     return checks, tables, summary, notes
 
 
@@ -212,7 +215,9 @@ def measurement_checks(result: Mapping[str, Any], tol: Mapping[str, Any], ctx: M
                "median_rms_residual_mm": rms_med,
                "median_pdop": num(np.nanmedian(geom[ok])) if geom is not None and ok.any()
                else None}
-    summary.update(u3d_summary(arr(result.get("covariance"), 3), ok))
+    summary.update(u3d_summary(arr(result.get("covariance"), 3), ok,
+                               arr(result.get("radius_95"), 1)))
+    summary.update(coverage_details(result))
     return checks, tables, summary, notes
 
 

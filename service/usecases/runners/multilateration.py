@@ -98,7 +98,9 @@ def run_measure(ctx: JobContext) -> Outcome:
                                       "number": ctx.calibration["number"]}}
     if d.reference_points:
         result["reference_checks"] = reference_checks(res.points, res.covariance,
-                                                      d.reference_points, k, d.point_ids)
+                                                      d.reference_points, k, d.point_ids,
+                                                      dof=res.coverage_dof,
+                                                      dof_axes=res.coverage_dof_axes)
     ok = np.asarray(res.ok, bool)
     summary = {"points": int(ok.size), "points_ok": int(ok.sum()),
                "calibration_version": result["calibration_version"],

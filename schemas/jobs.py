@@ -14,6 +14,18 @@ class JobError(BaseModel):
     field: str | None = None
 
 
+QaVerdict = Literal["pass", "fail"]
+
+
+class CreatedVersion(BaseModel):
+    """The calibration version a calibration job created."""
+
+    id: str
+    number: int
+    qa_verdict: QaVerdict | None = Field(description="The version's QA verdict (the job's).")
+    href: str
+
+
 class JobOut(BaseModel):
     id: str
     network_id: str
@@ -28,8 +40,14 @@ class JobOut(BaseModel):
     duration_s: float | None
     error: JobError | None
     calibration_version_id: str | None = Field(
-        None, description="Measurement: the calibration version used."
+        None, description="Measurement: the calibration version used. Calibration jobs use "
+        "none; they name the version they created in created_version."
     )
+    created_version: CreatedVersion | None = Field(
+        None, description="Calibration jobs: the version this job created (once stored).")
+    qa_verdict: QaVerdict | None = Field(
+        None, description="Verdict of the job's QA report: 'fail' for a failed job (its "
+        "report explains the failure), null while the job is not finished.")
     links: dict[str, str]
 
 
@@ -42,6 +60,7 @@ class SessionAccepted(BaseModel):
 class JobResultOut(BaseModel):
     job_id: str
     kind: str
+    qa_verdict: QaVerdict | None = Field(None, description="Verdict of the job's QA report.")
     summary: dict[str, Any]
     result: dict[str, Any]
     calibration_version: dict[str, Any] | None = None

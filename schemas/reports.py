@@ -2,7 +2,9 @@
 
 A report is a list of *checks*, each with the figure it judges (``value``), its threshold,
 its status and, where one exists, the plot that shows it; an overall ``verdict`` (fail if any
-check fails); tables of the key numbers; the figures drawn in the HTML / PDF renderings; and
+check fails; a calibration version's report reuses its job's checks, so both show one
+verdict; a failed job's report fails with a ``computation`` check naming the reason); tables
+of the key numbers; the figures drawn in the HTML / PDF renderings; and
 the provenance needed to recompute and trace the result.
 
 Units: every length in mm, angle in rad, unless a check's or column's ``unit`` says otherwise
@@ -98,12 +100,41 @@ class Provenance(_Model):
     software: dict[str, str]
     calibration_version: dict[str, Any] | None = Field(
         None, description="The version used (measurement) or reported (version report).")
+    created_version: dict[str, Any] | None = Field(
+        None, description="Calibration jobs (JSON report): the version the job created (id, "
+                          "number), named when the result is stored.")
     audit: dict[str, Any] | None = Field(
         None, description="Audit chain head (seq, hash) read when the report was built, or "
                           "{'available': false, 'reason': ...}.")
     instruments: list[dict[str, Any]] = Field(default_factory=list)
     reference_artefacts: list[dict[str, Any]] = Field(default_factory=list)
     generated_at: str
+
+
+class VersionState(_Model):
+    """A calibration version record's life-cycle state: what a version report prints as its
+    'Record state'. Version reports are served with the record's current state."""
+
+    status: str
+    state_sha256: str | None = Field(None, description="SHA-256 of '<content>:<status>'.")
+    qa_verdict: Literal["pass", "fail"] | None = Field(
+        None, description="The verdict recorded with the version (null: not recorded).")
+    created_by: str | None = None
+    created_at: str | None = None
+    approved_by: str | None = None
+    approved_at: str | None = None
+    meaning: str | None = Field(None, description="What the approval signature means.")
+    approval_override: str | None = Field(
+        None, description="Written reason for approving a version whose verdict is not pass.")
+    activated_by: str | None = None
+    activated_at: str | None = None
+    activation_override: str | None = Field(
+        None, description="Written reason given at the latest activation of a version whose "
+                          "verdict is not pass.")
+    status_changed_by: str | None = None
+    status_changed_at: str | None = None
+    status_reason: str | None = None
+    as_of: str = Field(description="When this state was read from the record.")
 
 
 class Report(_Model):
@@ -122,5 +153,8 @@ class Report(_Model):
                                           description="The thresholds applied (defaults filled).")
     notes: list[str] = Field(default_factory=list)
     provenance: Provenance
+    lifecycle: VersionState | None = Field(
+        None, description="Version reports: the version record's state (status, approval, "
+                          "activation, overrides) when the report was fetched.")
     rendering: dict[str, Scalar] = Field(default_factory=dict,
                                          description="Which renderings exist, timings in s.")

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StringConstraints
 
 from schemas.common import Strict
 
 VersionStatus = Literal["candidate", "approved", "active", "superseded", "rejected", "retired"]
+QaVerdict = Literal["pass", "fail"]
 
 
 class VersionSummary(BaseModel):
@@ -26,13 +27,23 @@ class VersionSummary(BaseModel):
         description="SHA-256 of '<content_sha256>:<status>'; the ETag and audit before/after.")
     variance_factor: float | None
     dof: int | None
+    qa_verdict: QaVerdict | None = Field(
+        None, description="The producing job's QA verdict, fixed at creation (the job report "
+        "and the version report show it). null: not recorded. Approving or activating a "
+        "version whose verdict is not 'pass' needs an override.")
     created_by: str
     created_at: datetime
     reviewed_by: str | None = Field(None, description="Approver (never the creator).")
     reviewed_at: datetime | None = None
     review_meaning: str | None = Field(None, description="What the approval signature means.")
+    review_override: str | None = Field(
+        None, description="The approver's written reason for approving a version whose QA "
+        "verdict is not pass (null: no override was needed).")
     activated_by: str | None = None
     activated_at: datetime | None = None
+    activation_override: str | None = Field(
+        None, description="The written reason given at the latest activation of a version "
+        "whose QA verdict is not pass (null: no override was needed).")
     status_changed_by: str | None = None
     status_changed_at: datetime | None = None
     status_reason: str | None = None
@@ -54,6 +65,9 @@ class VersionOut(VersionSummary):
     residual_stats: dict[str, Any]
     inputs: list[dict[str, Any]] = Field(description="Input sessions: session_id and sha256.")
     solver: dict[str, Any] = Field(description="Solver name, settings, software version.")
+    qa: dict[str, Any] | None = Field(
+        None, description="The producing job's QA as recorded with the version: verdict, "
+        "checks and tolerances (schema_version of the QA report).")
     covariance: CovarianceInfo
 
 
@@ -67,11 +81,27 @@ class CovarianceOut(CovarianceInfo):
     matrix: list[list[float]]
 
 
+OVERRIDE_MIN_LENGTH = 20
+
+
+class Override(Strict):
+    """A reviewer's written decision to approve / activate a version whose QA verdict is
+    not pass; recorded on the version, in the audit event and on the version report."""
+
+    reason: Annotated[str, StringConstraints(strip_whitespace=True)] = Field(
+        min_length=OVERRIDE_MIN_LENGTH, max_length=2000, examples=[
+        "max PDOP 3.1 over targets near the floor only; station sigmas 15 um, within the "
+        "cell's 50 um budget"])
+
+
 class ApproveBody(Strict):
     """An approval signature: its meaning is recorded with the approver's name and time."""
 
     meaning: str = Field(min_length=3, max_length=2000, examples=[
         "reviewed residuals and uncertainties; approved for production use"])
+    override: Override | None = Field(
+        None, description="Required when the version's QA verdict is not pass (otherwise "
+        "409 verdict_not_pass); refused when it passed (422 override_not_needed).")
 
 
 class ReasonBody(Strict):
@@ -83,6 +113,9 @@ class ReasonBody(Strict):
 
 class ActivateBody(Strict):
     reason: str | None = Field(None, max_length=2000, examples=["new shift calibration"])
+    override: Override | None = Field(
+        None, description="Required when the version's QA verdict is not pass (otherwise "
+        "409 verdict_not_pass); refused when it passed (422 override_not_needed).")
 
 
 class TransitionOut(BaseModel):

@@ -6,7 +6,8 @@
     lvmcal migrate          alembic upgrade head
     lvmcal audit-verify     verify the audit hash chain, print its head
     lvmcal replay NETWORK   recompute every calibration version from its stored session
-    lvmcal submit FILE      upload a session JSON, wait, print the result summary
+    lvmcal submit FILE      upload a session JSON, wait, print the result summary and the
+                            QA verdict; exit 1 if the job failed or its verdict is FAIL
 """
 
 from __future__ import annotations
@@ -118,22 +119,61 @@ def _submit(args) -> int:
     if token := os.environ.get("LVMCAL_TOKEN"):
         headers["Authorization"] = f"Bearer {token}"
     with httpx.Client(base_url=args.url, headers=headers, timeout=60) as client:
-        r = client.post("/v1/sessions", content=Path(args.file).read_bytes())
-        if r.status_code >= 400:
-            print(json.dumps(r.json(), indent=2), file=sys.stderr)
-            return 1
-        job = r.json()["job"]
-        print(f"job {job['id']} queued", file=sys.stderr)
-        deadline = time.monotonic() + args.timeout
-        while job["status"] in ("queued", "running") and time.monotonic() < deadline:
-            time.sleep(0.5)
-            job = client.get(f"/v1/jobs/{job['id']}").json()
-        if job["status"] != "succeeded":
-            print(json.dumps(job, indent=2))
-            return 1
+        return submit(client, Path(args.file).read_bytes(), timeout=args.timeout)
+
+
+def submit(client, body: bytes, *, timeout: float = 300, pause=time.sleep,
+           out=None, err=None) -> int:
+    """Upload ``body``, wait for its job, print the result summary (stdout, JSON) and the QA
+    verdict with the failed checks (stderr). Exit code: 0 = succeeded and PASS; 1 = upload
+    refused, job failed or not finished in time, or QA verdict FAIL."""
+    out, err = out or sys.stdout, err or sys.stderr
+    r = client.post("/v1/sessions", content=body, headers={"Content-Type": "application/json"})
+    if r.status_code >= 400:
+        print(json.dumps(r.json(), indent=2), file=err)
+        return 1
+    job = r.json()["job"]
+    print(f"job {job['id']} queued", file=err)
+    deadline = time.monotonic() + timeout
+    while job["status"] in ("queued", "running") and time.monotonic() < deadline:
+        pause(0.5)
+        job = client.get(f"/v1/jobs/{job['id']}").json()
+    if job["status"] in ("queued", "running"):
+        print(json.dumps(job, indent=2), file=out)
+        print(f"job {job['id']} still {job['status']} after {timeout:g} s", file=err)
+        return 1
+    if job["status"] == "succeeded":
         res = client.get(f"/v1/jobs/{job['id']}/result").json()
-        print(json.dumps(res["summary"], indent=2))
-    return 0
+        print(json.dumps(res["summary"], indent=2), file=out)
+    else:
+        print(json.dumps(job, indent=2), file=out)
+    rep = client.get(f"/v1/jobs/{job['id']}/report.json")
+    report = rep.json() if rep.status_code == 200 else None
+    status = (report or {}).get("verdict", {}).get("status") or job.get("qa_verdict")
+    _print_verdict(job, report, err)
+    return 0 if job["status"] == "succeeded" and status == "pass" else 1
+
+
+def _print_verdict(job: dict, report: dict | None, err) -> None:
+    if job["status"] == "failed":
+        e = job.get("error") or {}
+        print(f"job {job['id']} FAILED: {e.get('reason')}: {e.get('message')}", file=err)
+    if report is None:
+        print("verdict: unknown (no QA report)", file=err)
+    else:
+        v = report["verdict"]
+        print(f"verdict: {v['status'].upper()} -- {v['text']}", file=err)
+        for c in report.get("checks", []):
+            if c.get("status") == "fail":
+                print(f"  failed {c['id']}: {c.get('reason') or c.get('title')}", file=err)
+    cv = job.get("created_version")
+    if cv:
+        note = "" if cv.get("qa_verdict") == "pass" else \
+            "; approving or activating it needs an override with a written reason"
+        print(f"calibration version {cv['number']} created (candidate, QA "
+              f"{(cv.get('qa_verdict') or 'not recorded').upper()}){note}: {cv['href']}",
+              file=err)
+    print(f"report: /v1/jobs/{job['id']}/report.html", file=err)
 
 
 def build_parser() -> argparse.ArgumentParser:

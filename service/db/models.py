@@ -165,6 +165,10 @@ class Artifact(Base):
     content: Mapped[bytes] = deferred(mapped_column(LargeBinary))
     sha256: Mapped[str] = mapped_column(String(64))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # Version documents: the version's ``status_changed_at`` they were rendered for (null =
+    # a candidate never moved). A document whose value differs from the version's is stale
+    # and is re-rendered (migration 0004; :mod:`service.registry.export`).
+    version_state_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
     __table_args__ = (
         UniqueConstraint("job_id", "name", name="job_name"),
@@ -179,6 +183,8 @@ class CalibrationVersion(Base):
     a recorded approval, status moves only along the life cycle
     (:mod:`service.registry.lifecycle`), and approved / active / superseded need a reviewer
     other than ``created_by``. At most one version per network is active (partial index).
+    Migration 0004 adds the QA verdict to the content and refuses to approve / activate a
+    version whose verdict is not pass without a recorded override.
     """
 
     __tablename__ = "calibration_versions"
@@ -204,6 +210,10 @@ class CalibrationVersion(Base):
     content_sha256: Mapped[str] = mapped_column(String(64))
     created_by: Mapped[str] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # The producing job's QA verdict ('pass' | 'fail'; null = not recorded) and the checks /
+    # tolerances it was reached with, fixed at creation (content; migration 0004).
+    qa_verdict: Mapped[str | None] = mapped_column(String(8))
+    qa: Mapped[dict | None] = mapped_column(JSONType)
     reviewed_by: Mapped[str | None] = mapped_column(String(200))
     reviewed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     review_meaning: Mapped[str | None] = mapped_column(Text)
@@ -212,6 +222,11 @@ class CalibrationVersion(Base):
     status_changed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     status_changed_by: Mapped[str | None] = mapped_column(String(200))
     status_reason: Mapped[str | None] = mapped_column(Text)
+    # Written reasons of a reviewer who approved / activated a version whose QA verdict is
+    # not pass (null: no override was needed). The approval's is kept like the approval;
+    # the activation's belongs to the latest activation.
+    review_override: Mapped[str | None] = mapped_column(Text)
+    activation_override: Mapped[str | None] = mapped_column(Text)
 
     __table_args__ = (
         UniqueConstraint("network_id", "number", name="network_number"),

@@ -75,6 +75,7 @@ def version_record(db: Session, network_id: str, number: int, *,
             "parameters": v.parameters, "parameter_names": v.parameter_names,
             "datum": v.datum, "variance_factor": v.variance_factor, "dof": v.dof,
             "residual_stats": v.residual_stats, "inputs": v.inputs, "solver": v.solver,
+            "qa_verdict": v.qa_verdict, "qa": v.qa,
             "created_by": v.created_by, "created_at": v.created_at,
         },
         "covariance": {"parameter_names": v.parameter_names, "shape": v.covariance_shape,
@@ -82,9 +83,10 @@ def version_record(db: Session, network_id: str, number: int, *,
                        "matrix": cov.tolist()},
         "approval": None if v.reviewed_by is None else {
             "approved_by": v.reviewed_by, "approved_at": v.reviewed_at,
-            "meaning": v.review_meaning},
+            "meaning": v.review_meaning, "override": v.review_override},
         "activation": None if v.activated_by is None else {
-            "activated_by": v.activated_by, "activated_at": v.activated_at},
+            "activated_by": v.activated_by, "activated_at": v.activated_at,
+            "override": v.activation_override},
         "last_status_change": {"status": v.status, "by": v.status_changed_by,
                                "at": v.status_changed_at, "reason": v.status_reason},
         "job": None if job is None else {
@@ -107,18 +109,37 @@ def version_record(db: Session, network_id: str, number: int, *,
 
 
 def version_dict(v: CalibrationVersion, *, covariance: bool = True) -> dict[str, Any]:
-    """A version's fields as a plain dict (what the report renderer takes)."""
+    """A version's fields as a plain dict (what the report renderer takes), with its
+    life-cycle state (status, approval, activation, overrides)."""
     out = {"id": v.id, "network_id": v.network_id, "number": v.number, "status": v.status,
            "kind": v.kind, "parameters": v.parameters, "parameter_names": v.parameter_names,
            "datum": v.datum, "variance_factor": v.variance_factor, "dof": v.dof,
            "residual_stats": v.residual_stats, "inputs": v.inputs, "solver": v.solver,
            "content_sha256": v.content_sha256, "job_id": v.job_id,
            "created_at": v.created_at.isoformat() if v.created_at else None,
-           "created_by": v.created_by, "reviewed_by": v.reviewed_by,
-           "review_meaning": v.review_meaning}
+           "qa_verdict": v.qa_verdict, "qa": v.qa, **lifecycle_fields(v)}
     if covariance:
         out["covariance"] = load_covariance(v)
     return out
+
+
+def lifecycle_fields(v: CalibrationVersion) -> dict[str, Any]:
+    """The mutable life-cycle columns of a version (what 'Record state' prints)."""
+    return {"status": v.status, "state_sha256": state_hash(v), "qa_verdict": v.qa_verdict,
+            "created_by": v.created_by, "created_at": v.created_at,
+            "reviewed_by": v.reviewed_by, "reviewed_at": v.reviewed_at,
+            "review_meaning": v.review_meaning, "review_override": v.review_override,
+            "activated_by": v.activated_by, "activated_at": v.activated_at,
+            "activation_override": v.activation_override,
+            "status_changed_by": v.status_changed_by, "status_changed_at": v.status_changed_at,
+            "status_reason": v.status_reason}
+
+
+def current_state(v: CalibrationVersion) -> dict[str, Any]:
+    """The version record's state now, as reports print it (:class:`VersionState`)."""
+    from service.reports.checks.versions import version_state
+
+    return version_state(lifecycle_fields(v))
 
 
 def version_artifacts(db: Session, version_id: str) -> list[Artifact]:
@@ -162,18 +183,58 @@ def versions_missing_reports(db: Session, older_than: datetime, limit: int = 10)
     return list(db.execute(stmt).scalars())
 
 
-def store_version_documents(version_id: str) -> int:
-    """Render and store a version's report artifacts once (idempotent); returns how many.
+def versions_with_stale_reports(db: Session, limit: int = 10) -> list[str]:
+    """Ids of versions whose stored documents were rendered for an earlier life-cycle state
+    (approved, activated, superseded ... since): their 'Record state' must be refreshed."""
+    stmt = (select(CalibrationVersion.id).join(
+        Artifact, Artifact.calibration_version_id == CalibrationVersion.id)
+        .where(Artifact.version_state_at.is_distinct_from(CalibrationVersion.status_changed_at))
+        .group_by(CalibrationVersion.id).order_by(CalibrationVersion.id).limit(limit))
+    return list(db.execute(stmt).scalars())
 
-    Reads, renders and writes in three steps so no database lock is held while rendering.
+
+def is_stale(v: CalibrationVersion, art: Artifact) -> bool:
+    """Whether a stored version document predates the version's current state."""
+    return art.version_state_at != v.status_changed_at
+
+
+def current_document(v: CalibrationVersion, art: Artifact) -> bytes | None:
+    """A stored JSON / HTML version document with the record's current state put in
+    (cheap: no figure, no PDF); None if it cannot be patched (PDF, or an HTML rendered
+    before the state section existed) -- :func:`refresh_version_documents` then."""
+    if not is_stale(v, art):
+        return art.content
+    state = current_state(v)
+    if art.name == "report.json":
+        report = json.loads(art.content)
+        report["lifecycle"] = state
+        return json.dumps(report, ensure_ascii=False, indent=1).encode()
+    if art.name == "report.html":
+        from service.reports.render import splice_state
+
+        html = splice_state(art.content.decode(), state)
+        return html.encode() if html is not None else None
+    return None
+
+
+def store_version_documents(version_id: str) -> int:
+    """Render and store a version's report artifacts once (idempotent); refresh them when
+    the version's life-cycle state moved since they were rendered. Returns how many
+    documents were written.
+
+    Reads, renders and writes in separate steps so no database lock is held while rendering.
     """
     from service.db.engine import unit_of_work
     from service.reports import render_version_report
 
     with unit_of_work() as db:
-        if version_artifacts(db, version_id):
-            return 0
-        inputs = version_report_inputs(db, db.get(CalibrationVersion, version_id))
+        stored = bool(version_artifacts(db, version_id))
+        if not stored:
+            v = db.get(CalibrationVersion, version_id)
+            state_at = v.status_changed_at
+            inputs = version_report_inputs(db, v)
+    if stored:
+        return refresh_version_documents(version_id)
     _report, artifacts = render_version_report(**inputs)
     with unit_of_work() as db:
         if version_artifacts(db, version_id):  # another worker was quicker
@@ -181,5 +242,84 @@ def store_version_documents(version_id: str) -> int:
         for name, media_type, content in artifacts:
             db.add(Artifact(calibration_version_id=version_id, name=name,
                             media_type=media_type, content=content,
-                            sha256=hashlib.sha256(content).hexdigest()))
+                            sha256=hashlib.sha256(content).hexdigest(),
+                            version_state_at=state_at))
     return len(artifacts)
+
+
+def refresh_version_documents(version_id: str, db: Session | None = None) -> int:
+    """Bring a version's stored documents to its current life-cycle state: JSON and HTML
+    get the new 'Record state' (the figures and checks are kept), the PDF is rendered again
+    from that HTML. Idempotent; returns how many documents were rewritten.
+
+    With ``db`` (a request's session) its transaction is committed before rendering, so no
+    lock is held while the PDF is drawn; it is used again for the write.
+    """
+    from contextlib import nullcontext
+
+    from service.db.engine import unit_of_work
+    from service.reports.pdf import html_to_pdf, pdf_enabled
+
+    def session():
+        return nullcontext(db) if db is not None else unit_of_work()
+
+    with session() as s:
+        v = s.get(CalibrationVersion, version_id)
+        arts = {a.name: a for a in _with_content(s, version_id)}
+        if not any(is_stale(v, a) for a in arts.values()):
+            return 0
+        state_at = v.status_changed_at
+        new: dict[str, bytes] = {}
+        for name in ("report.json", "report.html"):
+            if name in arts and (doc := current_document(v, arts[name])) is not None:
+                new[name] = doc
+        full = "report.html" in arts and "report.html" not in new
+        inputs = version_report_inputs(s, v) if full else None
+        want_pdf = "report.pdf" in arts or pdf_enabled()
+    if db is not None:
+        db.commit()
+    if full:  # an old document without the state section: render the whole report again
+        from service.reports import render_version_report
+
+        _report, artifacts = render_version_report(**inputs)
+        new = {name: content for name, _t, content in artifacts}
+    elif want_pdf and "report.html" in new:
+        try:
+            new["report.pdf"] = html_to_pdf(new["report.html"].decode())
+        except Exception:  # the JSON / HTML are still refreshed; the PDF stays stale
+            import logging
+
+            logging.getLogger(__name__).exception("PDF of version %s failed", version_id)
+    written = 0
+    with session() as s:
+        v = s.execute(select(CalibrationVersion).where(CalibrationVersion.id == version_id)
+                      .with_for_update().execution_options(populate_existing=True)).scalar_one()
+        if v.status_changed_at != state_at:  # moved again meanwhile: the next pass renders
+            return 0
+        arts = {a.name: a for a in _with_content(s, version_id)}
+        for name, content in new.items():
+            a = arts.get(name)
+            if a is None:
+                a = Artifact(calibration_version_id=version_id, name=name,
+                             media_type=_MEDIA.get(name, "application/octet-stream"),
+                             content=b"", sha256="")
+                s.add(a)
+            elif not is_stale(v, a):
+                continue
+            a.content, a.sha256 = content, hashlib.sha256(content).hexdigest()
+            a.version_state_at = state_at
+            written += 1
+        s.flush()
+    return written
+
+
+_MEDIA = {"report.json": "application/json", "report.html": "text/html; charset=utf-8",
+          "report.pdf": "application/pdf"}
+
+
+def _with_content(db: Session, version_id: str) -> list[Artifact]:
+    from sqlalchemy.orm import undefer
+
+    return list(db.execute(select(Artifact).options(undefer(Artifact.content))
+                           .where(Artifact.calibration_version_id == version_id)
+                           .execution_options(populate_existing=True)).scalars())

@@ -15,6 +15,13 @@
   active. Activation supersedes the previously active version in the same transaction,
   under the network row lock, so exactly one version is active at any moment; a partial
   unique index and a trigger (migration 0002) enforce the same in the database.
+* One verdict per computation: a version carries its producing job's QA verdict
+  (``qa_verdict``). Approving or activating a version whose verdict is not ``pass`` (``fail``,
+  or not recorded) is refused (409, reason ``verdict_not_pass``) unless the reviewer gives an
+  override with a written reason; the reason is stored on the version (``review_override``
+  / ``activation_override``), carried by the audit event and printed on the version report.
+  An override of a version that passed is refused (422, ``override_not_needed``). The
+  database refuses the same moves without a recorded override (migration 0004).
 * Every transition appends an audit event with the before / after state hash
   (:func:`service.registry.versions.state_hash`) in the caller's transaction.
 
@@ -32,7 +39,7 @@ from service.audit import append_event
 from service.db.models import CalibrationVersion, Network, utcnow
 from service.registry.versions import get_version, state_hash
 from service.security import Actor
-from service.usecases.errors import Conflict, Forbidden, NotFound, UseCaseError
+from service.usecases.errors import Conflict, Forbidden, NotFound, Unprocessable, UseCaseError
 
 # action -> statuses it may start from, and the status it leads to.
 TRANSITIONS: dict[str, tuple[tuple[str, ...], str]] = {
@@ -80,6 +87,29 @@ def _check(action: str, v: CalibrationVersion, if_match: str | None) -> str:
     return target
 
 
+def _failed_checks(v: CalibrationVersion) -> list[str]:
+    return list(((v.qa or {}).get("verdict") or {}).get("failed") or [])
+
+
+def _gate(action: str, v: CalibrationVersion, override: str | None) -> dict | None:
+    """The override record an approval / activation of ``v`` needs (None for a PASS
+    version); raises if a non-PASS version comes without one, or a PASS one with one."""
+    if v.qa_verdict == "pass":
+        if override is not None:
+            raise Unprocessable(f"version {v.number} passed its QA; {action} it without an "
+                                "override", field="override", reason="override_not_needed")
+        return None
+    if override is None:
+        failed = _failed_checks(v)
+        what = (f"its QA verdict is FAIL (failed checks: {', '.join(failed) or 'see report'})"
+                if v.qa_verdict == "fail" else "its QA verdict was not recorded")
+        raise Conflict(f"version {v.number} cannot be {_PAST[action]}: {what}. A reviewer may "
+                       f"{action} it anyway with a written reason: "
+                       '{"override": {"reason": "..."}} in the request body',
+                       field="override", reason="verdict_not_pass")
+    return {"reason": override, "qa_verdict": v.qa_verdict, "failed_checks": _failed_checks(v)}
+
+
 def _audit(db: Session, v: CalibrationVersion, actor: str, action: str, before: str,
            details: dict) -> None:
     append_event(db, actor=actor, action=f"version.{action}", subject_type="calibration_version",
@@ -89,8 +119,10 @@ def _audit(db: Session, v: CalibrationVersion, actor: str, action: str, before: 
 
 
 def approve(db: Session, network_id: str, number: int, actor: Actor, meaning: str, *,
-            if_match: str | None = None) -> TransitionResult:
-    """candidate -> approved, signed by a reviewer who is not the version's creator."""
+            override: str | None = None, if_match: str | None = None) -> TransitionResult:
+    """candidate -> approved, signed by a reviewer who is not the version's creator.
+
+    A version whose QA verdict is not pass needs ``override`` (the written reason)."""
     actor.require("reviewer")
     _lock_network(db, network_id)
     v = get_version(db, network_id, number)
@@ -98,11 +130,14 @@ def approve(db: Session, network_id: str, number: int, actor: Actor, meaning: st
     if actor.name == v.created_by:
         raise Forbidden(f"{actor.name!r} created version {v.number} and cannot approve it; "
                         "a second person must review it", reason="self_approval")
+    forced = _gate("approve", v, override)
     now, before = utcnow(), v.status
     v.status, v.reviewed_by, v.reviewed_at, v.review_meaning = target, actor.name, now, meaning
+    v.review_override = override
     v.status_changed_at, v.status_changed_by = now, actor.name
     db.flush()
-    _audit(db, v, actor.name, "approved", before, {"meaning": meaning})
+    _audit(db, v, actor.name, "approved", before,
+           {"meaning": meaning, "qa_verdict": v.qa_verdict, "override": forced})
     return TransitionResult(v)
 
 
@@ -128,8 +163,12 @@ def retire(db: Session, network_id: str, number: int, actor: Actor, reason: str,
 
 
 def activate(db: Session, network_id: str, number: int, actor: Actor,
-             reason: str | None = None, *, if_match: str | None = None) -> TransitionResult:
+             reason: str | None = None, *, override: str | None = None,
+             if_match: str | None = None) -> TransitionResult:
     """approved | superseded -> active; the previously active version becomes superseded.
+
+    A version whose QA verdict is not pass needs ``override`` (the written reason) at every
+    activation, a roll-back included.
 
     Both changes and their audit events happen in one transaction under the network row
     lock: concurrent activations of one network serialise and leave exactly one active.
@@ -138,6 +177,7 @@ def activate(db: Session, network_id: str, number: int, actor: Actor,
     _lock_network(db, network_id)
     v = get_version(db, network_id, number)
     target = _check("activate", v, if_match)
+    forced = _gate("activate", v, override)
     previous = db.execute(select(CalibrationVersion).where(
         CalibrationVersion.network_id == network_id, CalibrationVersion.status == "active")
     ).scalar_one_or_none()
@@ -148,10 +188,12 @@ def activate(db: Session, network_id: str, number: int, actor: Actor,
               {"superseded_by": v.number}, now=now)
     before = v.status
     v.status, v.activated_by, v.activated_at = target, actor.name, now
+    v.activation_override = override
     v.status_changed_at, v.status_changed_by, v.status_reason = now, actor.name, reason
     db.flush()
     _audit(db, v, actor.name, "activated", before,
-           {"reason": reason, "supersedes": previous.number if previous else None})
+           {"reason": reason, "supersedes": previous.number if previous else None,
+            "qa_verdict": v.qa_verdict, "override": forced})
     return TransitionResult(v, previous)
 
 

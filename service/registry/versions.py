@@ -10,7 +10,9 @@ Two hashes identify a version:
 
 * ``content_sha256`` -- SHA-256 of the canonical JSON of everything the calibration *is*
   (parameters, covariance hash, datum, statistics, inputs and solver provenance, network,
-  number, creator). Fixed at creation; :func:`verify_content` recomputes it.
+  number, creator and -- for versions created since migration 0004 -- the producing job's
+  QA verdict with its checks and tolerances). Fixed at creation; :func:`verify_content`
+  recomputes it.
 * :func:`state_hash` -- SHA-256 of ``"<content_sha256>:<status>"``: the version *in its
   life-cycle state*. Audit events of transitions carry it as before / after hash; it is the
   HTTP ETag of a version's representation.
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -66,10 +69,28 @@ def content_hash(parameters: dict, covariance_sha256: str, datum: dict, inputs: 
 
 
 def _provenance(v: CalibrationVersion) -> dict[str, Any]:
-    return {"network_id": v.network_id, "number": v.number, "kind": v.kind,
-            "parameter_names": v.parameter_names, "variance_factor": v.variance_factor,
-            "dof": v.dof, "residual_stats": v.residual_stats, "solver": v.solver,
-            "job_id": v.job_id, "created_by": v.created_by}
+    out = {"network_id": v.network_id, "number": v.number, "kind": v.kind,
+           "parameter_names": v.parameter_names, "variance_factor": v.variance_factor,
+           "dof": v.dof, "residual_stats": v.residual_stats, "solver": v.solver,
+           "job_id": v.job_id, "created_by": v.created_by}
+    if v.qa_verdict is not None or v.qa is not None:
+        # versions stored before the verdict was recorded keep their original hash
+        out["qa_verdict"], out["qa"] = v.qa_verdict, v.qa
+    return out
+
+
+QA_KEYS = ("schema_version", "verdict", "checks", "tolerances")
+
+
+def qa_of_report(report: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """What a version keeps of its job's QA report: verdict, checks, tolerances.
+
+    The version report is built from exactly these (plus drift, which only warns), so the
+    job and its version show one verdict.
+    """
+    if not report or not isinstance(report.get("verdict"), Mapping):
+        return None
+    return json.loads(json.dumps({k: report.get(k) for k in QA_KEYS}))
 
 
 def state_hash(version: CalibrationVersion, status: str | None = None) -> str:
@@ -79,8 +100,13 @@ def state_hash(version: CalibrationVersion, status: str | None = None) -> str:
 
 
 def create_version(db: Session, *, network_id: str, job_id: str, calib: NewCalibration,
-                   inputs: list[dict], actor: str) -> CalibrationVersion:
+                   inputs: list[dict], actor: str,
+                   qa: Mapping[str, Any] | None = None) -> CalibrationVersion:
     """Insert the next version (status candidate) of ``network_id`` and audit it.
+
+    ``qa``: the producing job's QA (:func:`qa_of_report`); its verdict becomes the
+    version's ``qa_verdict``. Without it the verdict is not recorded (null), and approving
+    or activating the version needs an override like a failed one.
 
     Runs in the caller's transaction; the network row stays locked until it commits, so
     concurrent calibrations of one network are numbered 1, 2, 3 ... in commit order.
@@ -98,7 +124,8 @@ def create_version(db: Session, *, network_id: str, job_id: str, calib: NewCalib
         datum=calib.datum, variance_factor=calib.variance_factor, dof=calib.dof,
         residual_stats=calib.residual_stats, covariance=raw, covariance_shape=shape,
         covariance_dtype=dtype, covariance_sha256=cov_sha, inputs=inputs, solver=solver,
-        created_by=actor,
+        created_by=actor, qa=dict(qa) if qa else None,
+        qa_verdict=(qa or {}).get("verdict", {}).get("status") if qa else None,
     )
     version.content_sha256 = content_hash(calib.parameters, cov_sha, calib.datum, inputs,
                                           **_provenance(version))
@@ -107,7 +134,10 @@ def create_version(db: Session, *, network_id: str, job_id: str, calib: NewCalib
     append_event(db, actor=actor, action="version.created", subject_type="calibration_version",
                  subject_id=version.id, network_id=network_id, after_sha256=state_hash(version),
                  details={"number": version.number, "job_id": job_id, "kind": calib.kind,
-                          "content_sha256": version.content_sha256})
+                          "content_sha256": version.content_sha256,
+                          "qa_verdict": version.qa_verdict,
+                          "failed_checks": list(((qa or {}).get("verdict") or {})
+                                                .get("failed") or [])})
     return version
 
 

@@ -4,9 +4,14 @@ The checks come from :mod:`service.reports.checks`, the choice of figures per jo
 :mod:`service.reports.figures`; this module adds provenance, validates the report, renders
 the HTML template and the PDF, and returns the artifacts.
 
-Runs in the worker (never in a request). :func:`render_job_report` is called by
+Runs in the worker. :func:`render_job_report` is called by
 ``service.usecases.compute.compute_job``; :func:`render_version_report` by the worker when a
 calibration version is created (its artifacts are stored with ``calibration_version_id``).
+
+Two cheap renderings may run in a request: :func:`splice_state` puts a version record's
+current state (status, approval, activation, overrides) into a stored version report's HTML
+(the ``Record state`` section between ``<!--lvmcal:state-->`` markers), and
+:func:`render_failed_job_report` builds the small report of a failed job (no figures).
 """
 
 from __future__ import annotations
@@ -68,6 +73,26 @@ def render_html(report: Mapping[str, Any], figures: Sequence[Figure]) -> str:
     css = (TEMPLATES / "report.css").read_text()
     figs = [{"info": info, "svg": svg} for info, svg in figures]
     return _env().get_template("report.html").render(r=report, figures=figs, css=css)
+
+
+STATE_OPEN, STATE_CLOSE = "<!--lvmcal:state-->", "<!--/lvmcal:state-->"
+
+
+def render_state_html(state: Mapping[str, Any]) -> str:
+    """The 'Record state' section of a version report (between its markers)."""
+    from schemas.reports import VersionState
+
+    s = VersionState.model_validate(dict(state)).model_dump(mode="json")
+    return STATE_OPEN + _env().get_template("state.html").render(s=s) + STATE_CLOSE
+
+
+def splice_state(html: str, state: Mapping[str, Any]) -> str | None:
+    """``html`` (a stored version report) with its 'Record state' section replaced by
+    ``state``; None if the document has no such section (rendered before it existed)."""
+    start, end = html.find(STATE_OPEN), html.find(STATE_CLOSE)
+    if start < 0 or end < start:
+        return None
+    return html[:start] + render_state_html(state) + html[end + len(STATE_CLOSE):]
 
 
 # --------------------------------------------------------------------------- provenance
@@ -229,7 +254,9 @@ def render_version_report(version: Mapping[str, Any],
             session["sha256"] = ", ".join(str(i.get("sha256")) for i in inputs)
     report["provenance"] = provenance(
         network=network or {"id": version.get("network_id")}, session=session,
-        job_id=version.get("job_id"), calibration=version,
+        job_id=version.get("job_id"),
+        # the version's status is in report["lifecycle"], which is kept current
+        calibration={k: v for k, v in version.items() if k != "status"},
         audit=audit if audit is not None else read_audit_head())
     sw = (version.get("solver") or {})
     if sw.get("version"):
@@ -239,4 +266,38 @@ def render_version_report(version: Mapping[str, Any],
     report, artifacts = finish(report, figs, notes, pdf=pdf, t0=t0)
     artifacts.insert(0, ("report.json", JSON_TYPE,
                          json.dumps(report, ensure_ascii=False, indent=1).encode()))
+    return report, artifacts
+
+
+def render_failed_job_report(job: Mapping[str, Any], *, network: Mapping[str, Any] | None = None,
+                             session: Mapping[str, Any] | None = None,
+                             audit: Mapping[str, Any] | None = None,
+                             html: bool = True, pdf: bool = False
+                             ) -> tuple[dict[str, Any], list[tuple[str, str, bytes]]]:
+    """QA report of a failed job, built from the job row (``id, kind, error, attempts``):
+    verdict FAIL with the failure's reason and message. Cheap (no figures); the PDF only
+    when asked. Returns (report, artifacts) like :func:`render_job_report`."""
+    from service.reports.checks.jobs import build_failed_job_report
+    from service.reports.pdf import html_to_pdf
+
+    t0 = time.perf_counter()
+    net = dict(network or {})
+    report = build_failed_job_report(job.get("kind") or "unknown", job.get("error"),
+                                     net.get("tolerances"), attempts=job.get("attempts"))
+    report["provenance"] = provenance(network=net or None, session=session,
+                                      job_id=job.get("id"),
+                                      calibration=job.get("calibration"),
+                                      audit=audit if audit is not None else read_audit_head())
+    report = Report.model_validate(report).model_dump(mode="json")
+    artifacts: list[tuple[str, str, bytes]] = []
+    rendering: dict[str, Any] = {"html": False, "pdf": False}
+    if html or pdf:
+        page = render_html(report, [])
+        rendering["html"] = True
+        artifacts.append(("report.html", HTML_TYPE, page.encode()))
+        if pdf:
+            artifacts.append(("report.pdf", PDF_TYPE, html_to_pdf(page)))
+            rendering["pdf"] = True
+    rendering["total_s"] = round(time.perf_counter() - t0, 3)
+    report["rendering"] = rendering
     return report, artifacts

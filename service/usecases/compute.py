@@ -22,7 +22,12 @@ from service.db.models import (
     Network,
     utcnow,
 )
-from service.registry.versions import NewCalibration, create_version, load_covariance
+from service.registry.versions import (
+    NewCalibration,
+    create_version,
+    load_covariance,
+    qa_of_report,
+)
 from service.usecases.sessions import parse_upload
 
 log = logging.getLogger(__name__)
@@ -104,8 +109,10 @@ def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
     """Write the result, its artifacts and the calibration version (with their audit events).
 
     The job stays ``running``: :func:`mark_succeeded` finishes it once the version's report
-    is stored too. Idempotent per job: if an earlier attempt of this job stored its outcome
-    and then died, nothing is written again and that attempt's version is returned.
+    is stored too. The job report's verdict goes into the summary (``qa_verdict``) and, with
+    its checks and tolerances, onto the new version: one verdict per computation.
+    Idempotent per job: if an earlier attempt of this job stored its outcome and then died,
+    nothing is written again and that attempt's version is returned.
     Returns the id of the job's calibration version, if it has one.
     """
     job = db.get(Job, claim.job_id)
@@ -115,12 +122,18 @@ def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
         return existing
     sess = db.get(MeasurementSession, job.session_id)
     version = None
+    qa = qa_of_report(outcome.report)
+    outcome.summary["qa_verdict"] = qa["verdict"]["status"] if qa else None
     if outcome.calibration is not None:
         version = create_version(db, network_id=job.network_id, job_id=job.id,
                                  calib=outcome.calibration,
                                  inputs=[{"session_id": sess.id, "sha256": sess.sha256}],
-                                 actor=job.created_by)
-        outcome.summary["calibration_version"] = {"id": version.id, "number": version.number}
+                                 actor=job.created_by, qa=qa)
+        outcome.summary["calibration_version"] = {"id": version.id, "number": version.number,
+                                                  "qa_verdict": version.qa_verdict}
+        if outcome.report is not None:  # the JSON job report names the version it created
+            outcome.report.setdefault("provenance", {})["created_version"] = {
+                "id": version.id, "number": version.number}
     db.add(JobResult(job_id=job.id, summary=outcome.summary, payload=outcome.result,
                      report=outcome.report))
     for name, media_type, content in outcome.artifacts:

@@ -186,34 +186,35 @@ def execute_job(job_id: str, worker: str,
 
 
 def versions_needing_reports(limit: int = 5) -> list[str]:
-    """Versions older than ``stale_after_s`` whose report was never stored."""
-    from service.registry.export import versions_missing_reports
+    """Versions older than ``stale_after_s`` whose report was never stored, and versions
+    whose stored report predates their life-cycle state (approved, activated ... since)."""
+    from service.registry.export import versions_missing_reports, versions_with_stale_reports
 
     older = utcnow() - timedelta(seconds=get_settings().stale_after_s)
     with unit_of_work() as db:
-        return versions_missing_reports(db, older, limit)
+        missing = versions_missing_reports(db, older, limit)
+        return missing + versions_with_stale_reports(db, max(limit - len(missing), 0))
 
 
 def backfill_version_reports(limit: int = 5) -> int:
-    """Render reports of versions whose worker died before doing so; returns how many."""
-    ids = versions_needing_reports(limit)
-    for version_id in ids:
-        _store_version_report(version_id)
-    return len(ids)
+    """Render reports of versions whose worker died before doing so, and refresh reports
+    whose version changed state; returns how many versions got documents written."""
+    return sum(_store_version_report(version_id) > 0
+               for version_id in versions_needing_reports(limit))
 
 
-def _store_version_report(version_id: str) -> None:
-    """Render the new version's report in the worker, after the version committed.
-
-    Outside any transaction so no lock is held while rendering. Idempotent; if it fails the
-    job still succeeds and :func:`backfill_version_reports` renders it later.
-    """
+def _store_version_report(version_id: str) -> int:
+    """Render the new version's report in the worker, after the version committed (or
+    refresh its state). Outside any transaction so no lock is held while rendering.
+    Idempotent; if it fails the job still succeeds and :func:`backfill_version_reports`
+    renders it later. Returns how many documents were written."""
     from service.registry.export import store_version_documents
 
     try:
-        store_version_documents(version_id)
+        return store_version_documents(version_id)
     except Exception:
         log.exception("could not render the report of calibration version %s", version_id)
+        return 0
 
 
 def _still_owned(db: Session, claim: Claim) -> bool:

@@ -63,12 +63,31 @@ def noisy(truth: np.ndarray, cov: np.ndarray, rng: np.random.Generator,
     return q[:12].reshape(4, 3), q[12:]
 
 
-def add_version(network_id: str, calib: NewCalibration, actor: str = "alice") -> int:
-    """Store ``calib`` as the next version (its own transaction); its number."""
+def job_qa(status: str = "pass") -> dict:
+    """A producing job's QA as a version records it: one global-test check that passes,
+    and (``status="fail"``) a parameter-sigma check that fails."""
+    from schemas.networks import Tolerances
+    from service.reports.checks.common import check, verdict
+
+    checks = [check("global_test", "pass", value=1.0, comparison="within", lower=0.6,
+                    upper=1.5)]
+    if status == "fail":
+        checks.append(check("parameter_sigmas", "fail", value=0.2, unit="mm", comparison="<=",
+                            threshold=0.05, reason="largest station sigma 0.2 mm exceeds "
+                            "the threshold 0.05 mm"))
+    return {"schema_version": "1.0", "verdict": verdict(checks), "checks": checks,
+            "tolerances": Tolerances().model_dump()}
+
+
+def add_version(network_id: str, calib: NewCalibration, actor: str = "alice",
+                qa: dict | str | None = "pass") -> int:
+    """Store ``calib`` as the next version (its own transaction); its number. ``qa``: the
+    job QA recorded with it ("pass" / "fail" for :func:`job_qa`, None: not recorded)."""
     with unit_of_work() as db:
         return create_version(db, network_id=network_id, job_id=uuid.uuid4().hex, calib=calib,
                               inputs=[{"session_id": uuid.uuid4().hex,
-                                       "sha256": uuid.uuid4().hex * 2}], actor=actor).number
+                                       "sha256": uuid.uuid4().hex * 2}], actor=actor,
+                              qa=job_qa(qa) if isinstance(qa, str) else qa).number
 
 
 def selfcal(rng: np.random.Generator, stations=NOMINAL_STATIONS, m: int = 30,

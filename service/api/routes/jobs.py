@@ -9,10 +9,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
 from schemas.csv_tables import TableError, is_multipart
-from schemas.jobs import JobOut, JobResultOut, SessionAccepted
+from schemas.jobs import CreatedVersion, JobOut, JobResultOut, SessionAccepted
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem, validation_errors
-from service.db.models import Job, JobResult, MeasurementSession
+from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSession
 from service.dispatch import publish_job
 from service.security import Actor, current_actor
 from service.usecases import jobs as jobs_uc
@@ -68,15 +68,39 @@ UPLOAD_EXAMPLES = {
 }
 
 
-def job_out(job: Job) -> JobOut:
+def job_out(job: Job, created: CreatedVersion | None = None,
+            qa_verdict: str | None = None) -> JobOut:
     links = {"self": f"/v1/jobs/{job.id}", "result": f"/v1/jobs/{job.id}/result",
              "session": f"/v1/sessions/{job.session_id}",
              "report": f"/v1/jobs/{job.id}/report"}
+    if created is not None:
+        links["created_version"] = created.href
     return JobOut(id=job.id, network_id=job.network_id, session_id=job.session_id, kind=job.kind,
                   status=job.status, attempts=job.attempts, created_by=job.created_by,
                   created_at=job.created_at, started_at=job.started_at,
                   finished_at=job.finished_at, duration_s=job.duration_s, error=job.error,
-                  calibration_version_id=job.calibration_version_id, links=links)
+                  calibration_version_id=job.calibration_version_id, created_version=created,
+                  qa_verdict="fail" if job.status == "failed" else qa_verdict, links=links)
+
+
+def jobs_out(db: Session, jobs: list[Job]) -> list[JobOut]:
+    """Jobs with the version each created and its QA verdict (two batched queries)."""
+    ids = [j.id for j in jobs]
+    created: dict[str, CreatedVersion] = {}
+    verdicts: dict[str, str | None] = {}
+    if ids:
+        for jid, vid, net, number, verdict in db.execute(
+                select(CalibrationVersion.job_id, CalibrationVersion.id,
+                       CalibrationVersion.network_id, CalibrationVersion.number,
+                       CalibrationVersion.qa_verdict).where(CalibrationVersion.job_id.in_(ids))):
+            created[jid] = CreatedVersion(id=vid, number=number, qa_verdict=verdict,
+                                          href=f"/v1/networks/{net}/versions/{number}")
+        done = [j.id for j in jobs if j.status == "succeeded"]
+        if done:
+            for jid, summary in db.execute(select(JobResult.job_id, JobResult.summary)
+                                           .where(JobResult.job_id.in_(done))):
+                verdicts[jid] = (summary or {}).get("qa_verdict")
+    return [job_out(j, created.get(j.id), verdicts.get(j.id)) for j in jobs]
 
 
 @router.post(
@@ -139,7 +163,7 @@ async def upload_session(request: Request, response: Response,
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     if not created:
         response.status_code = status.HTTP_200_OK
-    return SessionAccepted(session_id=sess.id, sha256=sess.sha256, job=job_out(job))
+    return SessionAccepted(session_id=sess.id, sha256=sess.sha256, job=jobs_out(db, [job])[0])
 
 
 @router.get("/sessions/{session_id}", summary="A session's metadata")
@@ -167,12 +191,12 @@ def list_jobs(network_id: str | None = None, status_: str | None = Query(None, a
         stmt = stmt.where(Job.network_id == network_id)
     if status_:
         stmt = stmt.where(Job.status == status_)
-    return [job_out(j) for j in db.execute(stmt).scalars()]
+    return jobs_out(db, list(db.execute(stmt).scalars()))
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="A job's state")
 def get_job(job_id: str, db: Session = Depends(db_session)) -> JobOut:
-    return job_out(jobs_uc.get_job(db, job_id))
+    return jobs_out(db, [jobs_uc.get_job(db, job_id)])[0]
 
 
 @router.get("/jobs/{job_id}/result", response_model=JobResultOut,
@@ -184,6 +208,7 @@ def get_job_result(job_id: str, request: Request, db: Session = Depends(db_sessi
                        instance=request.url.path, type_=TYPE_BASE + "not_finished")
     res = db.execute(select(JobResult).options(undefer(JobResult.payload))
                      .where(JobResult.job_id == job_id)).scalar_one()
-    body = JobResultOut(job_id=job.id, kind=job.kind, summary=res.summary, result=res.payload,
+    body = JobResultOut(job_id=job.id, kind=job.kind, qa_verdict=res.summary.get("qa_verdict"),
+                        summary=res.summary, result=res.payload,
                         calibration_version=res.summary.get("calibration_version"))
     return JSONResponse(body.model_dump(mode="json"))

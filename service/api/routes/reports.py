@@ -1,13 +1,21 @@
-"""QA report downloads of jobs and calibration versions (stored artifacts only).
+"""QA report downloads of jobs and calibration versions.
 
-Reports are rendered in the worker; these routes never render. ``.../report`` negotiates on
-``Accept`` (application/json, text/html, application/pdf; JSON when anything goes);
+Reports are rendered in the worker. ``.../report`` negotiates on ``Accept``
+(application/json, text/html, application/pdf; JSON when anything goes);
 ``.../report.json|.html|.pdf`` name the format explicitly. A missing report is a 404 problem,
 a job that has not finished a 409 problem.
+
+* A version report always shows the record's current state (status, approval, activation,
+  overrides): a stored document rendered for an earlier state gets the current 'Record
+  state' put in on the fly (JSON, HTML: cheap), and a stale PDF is rendered again from that
+  HTML once and stored (the worker usually did so already, right after the transition).
+* A failed job's report is built from the job's error when asked (verdict FAIL, the reason
+  and message in a ``computation`` check; no figures).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from typing import Literal
 
@@ -18,7 +26,9 @@ from sqlalchemy.orm import Session, undefer
 from schemas.reports import Report
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
-from service.db.models import Artifact, CalibrationVersion, JobResult
+from service.db.models import Artifact, CalibrationVersion, Job, JobResult, MeasurementSession
+from service.db.models import Network as NetworkRow
+from service.registry import export
 from service.usecases import jobs as jobs_uc
 
 router = APIRouter(tags=["reports"])
@@ -33,7 +43,9 @@ _RESPONSES = {
         "application/pdf": {"schema": {"type": "string", "format": "binary"}}}},
     404: {"description": "No such job / version, or its report was not rendered"},
     406: {"description": "None of the accepted media types is available"},
-    409: {"description": "The job has not succeeded (yet)"},
+    409: {"description": "The job has not finished (yet)"},
+    503: {"description": "The version's PDF could not be rendered with its current state "
+                         "(the JSON and HTML reports are current)"},
 }
 
 
@@ -105,10 +117,12 @@ def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> 
         return problem(406, "Not acceptable", detail="reports are available as "
                        "application/json, text/html and application/pdf",
                        instance=request.url.path, type_=TYPE_BASE + "not_acceptable")
+    stem = f"lvmcal-job-{job.id}-report"
+    if job.status == "failed":
+        return _failed_job_report(job, fmt, stem, db)
     if job.status != "succeeded":
         return problem(409, "Job has no report", detail=f"job is {job.status}",
                        instance=request.url.path, type_=TYPE_BASE + "not_finished")
-    stem = f"lvmcal-job-{job.id}-report"
     if fmt == "json":
         res = db.execute(select(JobResult).options(undefer(JobResult.report))
                          .where(JobResult.job_id == job_id)).scalar_one_or_none()
@@ -124,6 +138,32 @@ def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> 
     return _send(fmt, art.content, stem, etag=art.sha256)
 
 
+def _failed_job_report(job: Job, fmt: Fmt, stem: str, db: Session) -> Response:
+    """The report of a failed job, built now from the job row (small, no figures)."""
+    from service.reports.render import render_failed_job_report
+
+    net = db.get(NetworkRow, job.network_id)
+    sess = db.get(MeasurementSession, job.session_id)
+    network = {"id": net.id, "name": net.name, "kind": net.kind,
+               "tolerances": net.tolerances} if net else {"id": job.network_id}
+    session = {"id": sess.id, "sha256": sess.sha256, "operator": sess.operator,
+               "measured_at": sess.measured_at.isoformat() if sess.measured_at else None,
+               "uploaded_by": sess.uploaded_by} if sess else None
+    calibration = None
+    if job.calibration_version_id:
+        v = db.get(CalibrationVersion, job.calibration_version_id)
+        calibration = {"id": v.id, "number": v.number, "status": v.status,
+                       "content_sha256": v.content_sha256} if v else None
+    report, arts = render_failed_job_report(
+        {"id": job.id, "kind": job.kind, "error": job.error, "attempts": job.attempts,
+         "calibration": calibration}, network=network, session=session,
+        html=fmt != "json", pdf=fmt == "pdf")
+    if fmt == "json":
+        return _send("json", json.dumps(report, ensure_ascii=False).encode(), stem)
+    content = dict((name, body) for name, _t, body in arts)[f"report.{fmt}"]
+    return _send(fmt, content, stem)
+
+
 def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Request,
                     db: Session) -> Response:
     v = db.execute(select(CalibrationVersion).where(CalibrationVersion.network_id == network_id,
@@ -137,12 +177,29 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
         return problem(406, "Not acceptable", detail="reports are available as "
                        "application/json, text/html and application/pdf",
                        instance=request.url.path, type_=TYPE_BASE + "not_acceptable")
+    stem = f"lvmcal-{network_id}-v{number}-report"
     art = _artifact(db, f"report.{fmt}", version_id=v.id)
     if art is None:
         return _not_found(request, f"calibration version {number} of {network_id!r} has no "
                           f"{fmt.upper()} report (reports are rendered when the version is "
                           "created)")
-    return _send(fmt, art.content, f"lvmcal-{network_id}-v{number}-report", etag=art.sha256)
+    if not export.is_stale(v, art):
+        return _send(fmt, art.content, stem, etag=art.sha256)
+    content = export.current_document(v, art)  # JSON / HTML: the current state put in
+    if content is None:  # PDF (or an old HTML): render it again with the current state
+        export.refresh_version_documents(v.id, db)
+        db.commit()
+        db.expire_all()
+        v = db.get(CalibrationVersion, v.id)
+        art = _artifact(db, f"report.{fmt}", version_id=v.id)
+        if art is None or export.is_stale(v, art):
+            return problem(503, "Report not current", detail=f"the {fmt.upper()} report of "
+                           f"version {number} could not be rendered with the version's "
+                           "current state; the JSON and HTML reports are current",
+                           instance=request.url.path, type_=TYPE_BASE + "report_not_current",
+                           headers={"Retry-After": "10"})
+        return _send(fmt, art.content, stem, etag=art.sha256)
+    return _send(fmt, content, stem, etag=hashlib.sha256(content).hexdigest())
 
 
 @router.get("/jobs/{job_id}/report", responses=_RESPONSES,

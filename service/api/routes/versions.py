@@ -38,8 +38,12 @@ Correction = Annotated[str, Query(pattern="^(bonferroni|none)$",
                                   description="Multiple-test correction over stations.")]
 _TRANSITION_ERRORS = {403: {"description": "Missing reviewer role, or self-approval"},
                       404: {"description": "Unknown network or version"},
-                      409: {"description": "Illegal transition (the current status is named)"},
-                      412: {"description": "If-Match does not match the current state"}}
+                      409: {"description": "Illegal transition (the current status is named), "
+                            "or (approve / activate) the version's QA verdict is not pass and "
+                            "the body has no override (reason verdict_not_pass)"},
+                      412: {"description": "If-Match does not match the current state"},
+                      422: {"description": "Invalid body, or an override of a version that "
+                            "passed (reason override_not_needed)"}}
 
 
 def _links(v: CalibrationVersion) -> dict[str, str]:
@@ -48,6 +52,7 @@ def _links(v: CalibrationVersion) -> dict[str, str]:
              "report": f"{base}/report.html", "audit": f"/v1/audit/events?subject_id={v.id}"}
     if v.job_id:
         links["job"] = f"/v1/jobs/{v.job_id}"
+        links["job_report"] = f"/v1/jobs/{v.job_id}/report"
     return links
 
 
@@ -56,10 +61,12 @@ def summary_out(v: CalibrationVersion) -> VersionSummary:
     return VersionSummary(
         id=v.id, network_id=v.network_id, number=v.number, status=v.status, kind=v.kind,
         job_id=v.job_id, content_sha256=v.content_sha256, state_sha256=registry.state_hash(v),
-        variance_factor=v.variance_factor, dof=v.dof, created_by=v.created_by,
-        created_at=v.created_at, reviewed_by=v.reviewed_by, reviewed_at=v.reviewed_at,
-        review_meaning=v.review_meaning, activated_by=v.activated_by,
-        activated_at=v.activated_at, status_changed_by=v.status_changed_by,
+        variance_factor=v.variance_factor, dof=v.dof, qa_verdict=v.qa_verdict,
+        created_by=v.created_by, created_at=v.created_at, reviewed_by=v.reviewed_by,
+        reviewed_at=v.reviewed_at, review_meaning=v.review_meaning,
+        review_override=v.review_override, activated_by=v.activated_by,
+        activated_at=v.activated_at, activation_override=v.activation_override,
+        status_changed_by=v.status_changed_by,
         status_changed_at=v.status_changed_at, status_reason=v.status_reason, links=_links(v))
 
 
@@ -68,7 +75,7 @@ def version_out(v: CalibrationVersion) -> VersionOut:
     return VersionOut(
         **summary_out(v).model_dump(), parameters=v.parameters,
         parameter_names=v.parameter_names, datum=v.datum, residual_stats=v.residual_stats,
-        inputs=v.inputs, solver=v.solver,
+        inputs=v.inputs, solver=v.solver, qa=v.qa,
         covariance=CovarianceInfo(shape=v.covariance_shape, dtype=v.covariance_dtype,
                                   sha256=v.covariance_sha256))
 
@@ -173,11 +180,14 @@ def _transition_response(db: Session, res: lifecycle.TransitionResult) -> JSONRe
 
 @router.post("/versions/{number}/approve",
              response_model=TransitionOut, responses=_TRANSITION_ERRORS,
-             summary="Approve a candidate (reviewer; not its creator)")
+             summary="Approve a candidate (reviewer; not its creator; a version whose QA "
+                     "verdict is not pass needs an override)")
 def approve(network_id: str, number: int, body: ApproveBody,
             if_match: str | None = Header(None), db: Session = Depends(db_session),
             actor: Actor = Depends(current_actor)):
-    res = lifecycle.approve(db, network_id, number, actor, body.meaning, if_match=if_match)
+    res = lifecycle.approve(db, network_id, number, actor, body.meaning,
+                            override=body.override.reason if body.override else None,
+                            if_match=if_match)
     return _transition_response(db, res)
 
 
@@ -193,12 +203,14 @@ def reject(network_id: str, number: int, body: ReasonBody,
 
 @router.post("/versions/{number}/activate",
              response_model=TransitionOut, responses=_TRANSITION_ERRORS,
-             summary="Make an approved version the active one; the previous one is superseded")
+             summary="Make an approved version the active one; the previous one is superseded "
+                     "(a version whose QA verdict is not pass needs an override)")
 def activate(network_id: str, number: int, body: ActivateBody | None = None,
              if_match: str | None = Header(None), db: Session = Depends(db_session),
              actor: Actor = Depends(current_actor)):
+    override = body.override.reason if body and body.override else None
     res = lifecycle.activate(db, network_id, number, actor, body.reason if body else None,
-                             if_match=if_match)
+                             override=override, if_match=if_match)
     return _transition_response(db, res)
 
 

@@ -16,6 +16,7 @@ from service.reports.checks.common import (
     CHECK_ORDER,
     KIND_TITLES,
     arr,
+    check,
     jsonable,
     not_applicable,
     resolve_tolerances,
@@ -88,6 +89,44 @@ def build_job_report(kind: str, result: Mapping[str, Any],
     return {"report_type": "job", "kind": kind, "title": KIND_TITLES.get(kind, kind),
             "verdict": verdict(checks), "checks": checks, "summary": jsonable(summary),
             "tables": jsonable(tables), "tolerances": tol, "notes": notes + list(more)}
+
+
+#: Why a job failed, as a report explains it (job.error["reason"] -> what it means).
+FAILURE_HINTS = {
+    "no_plausible_solution": "no start value led to a solution the data support; the session "
+                             "is not stored as a calibration",
+    "degenerate_geometry": "the layout cannot determine the unknowns (e.g. stations or "
+                           "targets in a plane, too few of them)",
+    "time_limit": "the computation did not finish within the job time limit",
+    "too_many_attempts": "the job was started too often without finishing (workers died)",
+    "internal_error": "the service failed while computing; the message names the error",
+}
+
+
+def build_failed_job_report(kind: str, error: Mapping[str, Any] | None,
+                            tolerances: Mapping[str, Any] | None = None, *,
+                            attempts: int | None = None) -> dict[str, Any]:
+    """The JSON report of a failed job: verdict FAIL, a ``computation`` check with the
+    failure's reason and message (``job.error``), every other check not applicable."""
+    tol, notes = resolve_tolerances(tolerances)
+    err = dict(error or {})
+    reason = str(err.get("reason") or "unknown")
+    message = str(err.get("message") or "the job failed without a message")
+    hint = FAILURE_HINTS.get(reason)
+    comp = check("computation", "fail", value=reason, comparison="none",
+                 reason=f"{reason}: {message}" + (f" ({hint})" if hint else ""),
+                 details={"reason": reason, "message": message, "field": err.get("field"),
+                          "attempts": attempts}, title="Computation")
+    checks = [comp] + [not_applicable(c, "not evaluated: the job failed before its result "
+                                         "could be checked") for c in CHECK_ORDER]
+    title = f"{KIND_TITLES.get(kind, kind)} – job failed"
+    return {"report_type": "job", "kind": kind, "title": title, "verdict": verdict(checks),
+            "checks": checks, "summary": jsonable({"status": "failed", "reason": reason,
+                                                   "field": err.get("field"),
+                                                   "attempts": attempts}),
+            "tables": [], "tolerances": tol,
+            "notes": [*notes, "No result, calibration version or figures exist for a failed "
+                              "job; fix the session (or the reason above) and upload again."]}
 
 
 def iter_figures(report: Mapping[str, Any]) -> Iterable[str]:

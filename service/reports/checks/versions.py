@@ -1,12 +1,21 @@
 """The JSON report of a calibration version, including drift since the previous version.
 
+One verdict per computation: a version created from a job carries that job's QA (verdict,
+checks, tolerances; ``version["qa"]``), and its report is built from exactly those checks
+plus the drift check, which only warns -- so the job report and the version report show the
+same verdict. Versions stored without their job's QA (before verdicts were recorded) get
+checks re-evaluated from the stored figures and a note saying so.
+
 :func:`version_stations` reads station / transmitter-centre positions and sigmas from a
-version (or a history item); :func:`drift_check` compares them with the previous version.
+version (or a history item); :func:`drift_check` compares them with the previous version;
+:func:`version_state` is the record's life-cycle state as reports print it.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -135,15 +144,10 @@ def drift_check(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]]
     return c, table
 
 
-def build_version_report(version: Mapping[str, Any],
-                         history: Sequence[Mapping[str, Any]] | None = None,
-                         tolerances: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON report of a calibration version (stored fields + optional history)."""
-    tol, notes = resolve_tolerances(tolerances)
-    kind = version.get("kind") or "unknown"
+def _recomputed_checks(version: Mapping[str, Any], tol: Mapping[str, Any], see: str,
+                       kind: str, names: list[str], sig: np.ndarray | None) -> list[dict]:
+    """Checks re-evaluated from a version's stored figures (versions without their QA)."""
     rs = version.get("residual_stats") or {}
-    job = version.get("job_id")
-    see = f"see the producing job's report ({job})" if job else "see the producing job's report"
     checks = [not_applicable("convergence",
                              f"a version is stored from a finished adjustment; {see}")]
     checks.append(global_test_check(version.get("variance_factor"), version.get("dof"),
@@ -159,9 +163,6 @@ def build_version_report(version: Mapping[str, Any],
                                if "n_rejected" in rs else None}, tol,
                               n_obs=rs.get("n_observations")))
     checks[-1]["plots"] = []
-    cov = arr(version.get("covariance"), 2)
-    names = list(version.get("parameter_names") or [])
-    sig = None if cov is None else np.sqrt(np.clip(np.diag(cov), 0, None))
     wm = kind.startswith("wmps")
     sel = ((lambda n: ".T_" in n) if wm else (lambda n: (station_index(n) or (0, 0))[0] > 0))
     checks.append(parameter_sigma_check(names, sig, tol["max_parameter_sigma"], selector=sel,
@@ -174,6 +175,68 @@ def build_version_report(version: Mapping[str, Any],
                   compare("monte_carlo", num(rs["mc_max_deviation"]), tol["mc_ratio_band"]))
     checks.append(not_applicable("reference_points", "a calibration version has no "
                                  "reference-point comparison"))
+    return checks
+
+
+def _iso(t: Any) -> str | None:
+    if t is None:
+        return None
+    if isinstance(t, datetime):
+        if t.tzinfo is None:
+            t = t.replace(tzinfo=UTC)
+        return t.astimezone(UTC).isoformat(timespec="seconds")
+    return str(t)
+
+
+def version_state(version: Mapping[str, Any], *, as_of: Any = None) -> dict[str, Any]:
+    """The version record's life-cycle state as a report prints it
+    (:class:`schemas.reports.VersionState`): status, approval, activation, overrides."""
+    return {"status": version.get("status"), "state_sha256": version.get("state_sha256"),
+            "qa_verdict": version.get("qa_verdict"),
+            "created_by": version.get("created_by"), "created_at": _iso(version.get("created_at")),
+            "approved_by": version.get("reviewed_by"),
+            "approved_at": _iso(version.get("reviewed_at")),
+            "meaning": version.get("review_meaning"),
+            "approval_override": version.get("review_override"),
+            "activated_by": version.get("activated_by"),
+            "activated_at": _iso(version.get("activated_at")),
+            "activation_override": version.get("activation_override"),
+            "status_changed_by": version.get("status_changed_by"),
+            "status_changed_at": _iso(version.get("status_changed_at")),
+            "status_reason": version.get("status_reason"),
+            "as_of": _iso(as_of or datetime.now(UTC))}
+
+
+def build_version_report(version: Mapping[str, Any],
+                         history: Sequence[Mapping[str, Any]] | None = None,
+                         tolerances: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON report of a calibration version (stored fields + optional history).
+
+    With ``version["qa"]`` (the producing job's verdict, checks and tolerances) the checks
+    and tolerances are those; ``tolerances`` (the network's now) only fill tolerance keys
+    the recorded QA lacks.
+    """
+    tol, notes = resolve_tolerances(tolerances)
+    kind = version.get("kind") or "unknown"
+    job = version.get("job_id")
+    see = f"see the producing job's report ({job})" if job else "see the producing job's report"
+    cov = arr(version.get("covariance"), 2)
+    names = list(version.get("parameter_names") or [])
+    sig = None if cov is None else np.sqrt(np.clip(np.diag(cov), 0, None))
+    wm = kind.startswith("wmps")
+    qa = version.get("qa") or {}
+    if qa.get("checks"):
+        tol = {**tol, **(qa.get("tolerances") or {})}
+        notes = [f"Checks and tolerances are those of the producing job's QA report "
+                 f"({job or 'job'}), recorded with the version when it was created: the job "
+                 "report and this report show one verdict. The drift check compares with "
+                 "earlier versions and only warns."]
+        checks = copy.deepcopy(list(qa["checks"]))
+    else:
+        notes.append("This version was stored without its job's QA verdict: the checks are "
+                     "re-evaluated from the stored figures, and approving or activating it "
+                     "needs an override.")
+        checks = _recomputed_checks(version, tol, see, kind, names, sig)
     dc, dt = drift_check(version, history, tol)
     checks.append(dc)
     p = version.get("parameters") or {}
@@ -192,19 +255,20 @@ def build_version_report(version: Mapping[str, Any],
         tables.append(dt)
     hist_rows = []
     for h in sorted(history or [], key=lambda h: h.get("number") or 0):
-        hist_rows.append({"number": h.get("number"), "status": h.get("status"),
+        hist_rows.append({"number": h.get("number"),
                           "created_at": str(h.get("created_at")) if h.get("created_at")
                           else None, "variance_factor": num(h.get("variance_factor"))})
     if hist_rows:
         tables.append({"id": "history", "title": "Versions of this network",
                        "columns": [{"key": "number", "label": "Version"},
-                                   {"key": "status", "label": "Status"},
                                    {"key": "created_at", "label": "Created"},
                                    {"key": "variance_factor", "label": "s0²"}],
-                       "rows": hist_rows, "total_rows": len(hist_rows), "note": None})
+                       "rows": hist_rows, "total_rows": len(hist_rows),
+                       "note": "This version's state is under 'Record state'; the others' "
+                               "are in the registry (GET /v1/networks/{id}/versions)."})
     datum = version.get("datum")
     summary = {"network_id": version.get("network_id"), "number": version.get("number"),
-               "status": version.get("status"), "kind": kind,
+               "qa_verdict": version.get("qa_verdict"), "kind": kind,
                "variance_factor": num(version.get("variance_factor")), "dof": version.get("dof"),
                "n_parameters": len(names),
                "datum": datum if isinstance(datum, str) else (datum or {}).get("description")
@@ -214,5 +278,6 @@ def build_version_report(version: Mapping[str, Any],
     return {"report_type": "calibration_version", "kind": kind,
             "title": f"Calibration version {version.get('number')} ({KIND_TITLES.get(kind, kind)})",
             "verdict": verdict(checks), "checks": checks, "summary": jsonable(summary),
-            "tables": jsonable(tables), "tolerances": tol, "notes": notes}
+            "tables": jsonable(tables), "tolerances": tol, "notes": notes,
+            "lifecycle": jsonable(version_state(version))}
 

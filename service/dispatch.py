@@ -4,7 +4,9 @@ Embedded: nothing to send, the runner polls the jobs table. Distributed: a Celer
 carries the job id; ``published_at`` on the job row is the outbox mark. The reconciler
 re-sends jobs still queued after ``requeue_after_s`` and jobs whose worker went silent, so a
 lost message or a dead worker never loses a job; duplicates are harmless because a job is
-claimed by a conditional update.
+claimed by a conditional update. The same pass asks a worker to render version reports
+that are missing or older than their version's life-cycle state (:func:`request_report_refresh`
+asks at once, after a transition).
 """
 
 from __future__ import annotations
@@ -57,6 +59,20 @@ def jobs_to_republish(limit: int = 100) -> list[str]:
                  Job.heartbeat_at < now - timedelta(seconds=s.stale_after_s)),
         )).order_by(Job.queued_at).limit(limit)
         return list(db.execute(stmt).scalars())
+
+
+def request_report_refresh() -> None:
+    """Distributed: ask a worker now to bring version reports up to their versions' state
+    (after an approval, activation ...); best effort, the reconciler asks again anyway.
+    Embedded: the runner does so whenever it is idle."""
+    if not get_settings().distributed:
+        return
+    try:
+        from workers.celery_app import get_celery
+
+        get_celery().send_task("lvmcal.backfill_version_reports")
+    except Exception:
+        log.warning("could not ask for a report refresh; the reconciler will", exc_info=True)
 
 
 def reconcile_once() -> int:

@@ -26,6 +26,7 @@ from schemas.versions import (
 )
 from service.api.deps import db_session
 from service.db.models import CalibrationVersion
+from service.dispatch import request_report_refresh
 from service.registry import export, history, lifecycle
 from service.registry import versions as registry
 from service.security import Actor, current_actor
@@ -173,6 +174,7 @@ def get_record(network_id: str, number: int, db: Session = Depends(db_session)):
 
 def _transition_response(db: Session, res: lifecycle.TransitionResult) -> JSONResponse:
     db.commit()  # the response must only report a committed transition
+    request_report_refresh()  # the version's stored report shows its new state soon
     body = TransitionOut(version=summary_out(res.version),
                          superseded=summary_out(res.superseded) if res.superseded else None)
     return _json(body, registry.state_hash(res.version))

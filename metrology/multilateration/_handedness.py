@@ -32,14 +32,21 @@ from typing import Any
 import numpy as np
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (cheaper than np.cross for these few vectors)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def out_of_plane_coordinates(points: np.ndarray) -> np.ndarray:
     """Signed distances of ``points[3:]`` from the plane of points 0, 1, 2 (the z of the
     321 frame: +z = (B2 - B1) x (B3 - B1))."""
     P = np.asarray(points, float)
     u = P[1] - P[0]
     v = P[2] - P[0]
-    nrm = np.cross(u, v)
-    nrm /= np.linalg.norm(nrm)
+    nrm = _cross(u, v)
+    nrm /= math.sqrt(float(nrm @ nrm))
     return (P[3:] - P[0]) @ nrm
 
 
@@ -50,14 +57,14 @@ def out_of_plane_jacobian(points: np.ndarray) -> np.ndarray:
     N = P.shape[0]
     u = P[1] - P[0]
     v = P[2] - P[0]
-    w = np.cross(u, v)
-    wn = float(np.linalg.norm(w))
+    w = _cross(u, v)
+    wn = math.sqrt(float(w @ w))
     nrm = w / wn
     r = P[3:] - P[0]  # (K, 3)
     z = r @ nrm
     g = (r - z[:, None] * nrm) / wn  # in-plane offsets over |u x v|
-    dB2 = np.cross(v, g)  # d z_k / d B2 = v x g_k
-    dB3 = np.cross(g, u)  # d z_k / d B3 = g_k x u
+    dB2 = _cross(v, g)  # d z_k / d B2 = v x g_k
+    dB3 = _cross(g, u)  # d z_k / d B3 = g_k x u
     K = N - 3
     G = np.zeros((K, N, 3))
     G[:, 0] = -nrm - dB2 - dB3
@@ -81,7 +88,10 @@ def handedness_evidence(z_nominal: np.ndarray, z_solution: np.ndarray, cov: np.n
     """(evidence in sigma units, per-source contributions (K,)) that the solution's
     out-of-plane coordinates ``z_solution`` have the nominal's handedness (module
     docstring); 0 when the solution has no out-of-plane extent."""
-    a = np.linalg.solve(cov, z_solution)
+    if cov.shape[0] == 1:
+        a = z_solution / cov[0, 0]
+    else:
+        a = np.linalg.solve(cov, z_solution)
     norm2 = float(z_solution @ a)
     if not norm2 > 0:
         return 0.0, np.zeros_like(z_solution)
@@ -112,8 +122,10 @@ def decide(nominal_points: np.ndarray | None, labels: list[str], sigmas: np.ndar
     contrib = None
     zn = None
     if nominal_points is not None and sigmas is not None:
+        G = out_of_plane_jacobian(nominal_points)
         zn = out_of_plane_coordinates(nominal_points)
-        cov = nominal_z_covariance(nominal_points, sigmas)
+        Gf = (G * np.asarray(sigmas, float)[None, :, None]).reshape(G.shape[0], -1)
+        cov = Gf @ Gf.T
         evidence, contrib = handedness_evidence(zn, zs, cov)
     if option_sign is not None:
         want = 1 if option_sign > 0 else -1

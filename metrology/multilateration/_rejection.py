@@ -492,9 +492,12 @@ def explained_by_gross_errors(prob: Problem, w0: np.ndarray, q: np.ndarray, T: n
         if not adj.status > 0:
             break
         rs0 = float(robust_s0(prob, adj.st.r, adj.w, adj.st.dof))
-    ok = bool(rs0 <= limit)
+    # explained: what remains fits the noise (the plain s0, not only its median)
+    s0 = math.sqrt(adj.st.vtpv / max(adj.st.dof, 1))
+    ok = bool(rs0 <= limit and s0 <= limit)
     return ok, {"robust_s0_before": before, "robust_s0_after_removals": rs0,
-                "removed": removed, "plausible": ok}, adj.q, adj.T, adj.active
+                "s0_after_removals": s0, "removed": removed, "plausible": ok}, \
+        adj.q, adj.T, adj.active
 
 
 def data_snooping(prob: Problem, adj: Adjustment, opts: SelfCalOptions, crit: float,

@@ -575,8 +575,9 @@ def self_calibrate(lengths: np.ndarray, sigma: float | np.ndarray, *,
         raise ConvergenceError(
             f"no plausible solution: {context}. The lowest minimum found leaves most "
             f"residuals about {best_rs0:.3g} times the stated sigma: a wrong local minimum "
-            "(give better nominal station positions or the home point), or the data do not "
-            "fit the stated sigma", field="lengths", reason="no_plausible_solution")
+            "(give better nominal station positions or the home point), more gross errors "
+            "than the redundancy can identify, or data that do not fit the stated sigma",
+            field="lengths", reason="no_plausible_solution")
 
     # ------------------------------------------------------------------ handedness
     q, T = best_q, best_T

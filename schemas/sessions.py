@@ -67,7 +67,19 @@ class SelfCalOptionsIn(Strict):
     alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(0.001, description="Data-snooping level.")
     monte_carlo_trials: Annotated[int, Field(ge=0, le=20_000)] = 0
     max_iterations: Annotated[int, Field(ge=1, le=500)] = 100
-    seed: int | None = None
+    seed: Annotated[int, Field(ge=0, lt=2**63)] | None = Field(
+        None, description="Random seed of restarts and Monte Carlo; default: derived from the "
+        "session's SHA-256, so the same upload always gives the same bytes.")
+    nominal_sigma: PositiveFinite = Field(
+        100.0, description="Standard uncertainty of each nominal station coordinate, length "
+        "units: weighs the nominal's out-of-plane evidence that decides the handedness "
+        "(mirror image) of the solution.")
+    home_sigma: PositiveFinite | None = Field(
+        None, description="The same for the home point (default nominal_sigma).")
+    out_of_plane_sign: Literal[-1, 1] | None = Field(
+        None, description="Side of the B1-B2-B3 plane of the station farthest from it (321 "
+        "frame, +z = (B2-B1) x (B3-B1)), when known otherwise; without it and without a "
+        "nominal layout the handedness is undecided and the verdict is not PASS.")
 
 
 class MultilaterationSelfCalData(Strict):

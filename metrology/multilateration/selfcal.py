@@ -193,8 +193,9 @@ class SelfCalResult:
 
         * "handedness_undecided" (fail) - the nominal's out-of-plane evidence is below
           ``handedness_min_evidence``: the result may be the mirror image;
-        * "handedness_by_convention" (warn) - no nominal layout and no
-          ``out_of_plane_sign``: the paper's convention (station 4 at -z) was applied;
+        * "handedness_by_convention" (fail) - no nominal layout and no
+          ``out_of_plane_sign``: the paper's convention (station 4 at -z) was applied,
+          which may be the mirror image;
         * "handedness_option_contradicts_nominal" (warn) - ``out_of_plane_sign`` overrode
           nominal evidence for the other handedness of more than the threshold;
         * "snooping_limit_reached" (fail) - data snooping stopped at a limit
@@ -705,12 +706,14 @@ def _flags(hand: dict[str, Any], snooping: SnoopingOutcome | None, opts: SelfCal
                 "image of the layout; give out_of_plane_sign, the home point or a nominal "
                 "with a clearer out-of-plane geometry")})
         else:
-            flags.append({"code": "handedness_by_convention", "severity": "warn",
+            # a guess is not a decision: the mirror image is a left-handed copy of the
+            # cell, wrong for every later measurement, so this fails the verdict
+            flags.append({"code": "handedness_by_convention", "severity": "fail",
                           "message": "no nominal layout: the handedness is the convention "
                                      f"(station {hand['reference'].split()[-1]} at "
                                      f"{'+' if hand['sign'] > 0 else '-'}z of the B1-B2-B3 "
                                      "plane); the data cannot tell a layout from its mirror "
-                                     "image"})
+                                     "image: give nominal positions or out_of_plane_sign"})
     elif hand["source"] == "option" and ev is not None and ev < -opts.handedness_min_evidence:
         flags.append({"code": "handedness_option_contradicts_nominal", "severity": "warn",
                       "message": f"out_of_plane_sign overrides a nominal layout that "

@@ -42,7 +42,10 @@ def run_selfcal(ctx: JobContext) -> Outcome:
     options = ml.SelfCalOptions(datum=o.datum, robust=o.robust, reject_outliers=o.reject_outliers,
                              alpha=o.alpha, monte_carlo_trials=o.monte_carlo_trials,
                              max_iterations=o.max_iterations,
-                             seed=content_seed(ctx.session["sha256"], o.seed))
+                             seed=content_seed(ctx.session["sha256"], o.seed),
+                             nominal_sigma=o.nominal_sigma * k,
+                             home_sigma=None if o.home_sigma is None else o.home_sigma * k,
+                             out_of_plane_sign=o.out_of_plane_sign)
     home = np.array(d.home, float) * k if d.home is not None else None
     res = ml.self_calibrate(lengths, sigma, absolute=absolute, nominal=nominal, home=home,
                             options=options)

@@ -13,7 +13,9 @@ import io
 import math
 import re
 import textwrap
+import xml.etree.ElementTree as ET
 from collections.abc import Sequence
+from functools import lru_cache
 from html import escape
 
 import matplotlib
@@ -59,21 +61,309 @@ def to_svg(fig: Figure, pid: str, title: str) -> str:
     """Serialise ``fig`` to an inline SVG element with id ``plot-<pid>`` and a title."""
     buf = io.StringIO()
     with matplotlib.rc_context({**RC, "svg.hashsalt": pid}):
+        fit_layout(fig)
         fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
-    s = buf.getvalue()
-    s = s[s.index("<svg"):]
-    s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, count=1, flags=re.S)
+    s = compact_svg(buf.getvalue())
     s = s.replace("<svg ", f'<svg id="plot-{pid}" data-plot="{pid}" role="img" '
                   f'aria-label="{escape(title)}" ', 1)
     head_end = s.index(">") + 1
     return s[:head_end] + f"<title>{escape(title)}</title>" + s[head_end:]
 
 
+# --------------------------------------------------------------------------- compact SVG
+_NS, _XLINK = "http://www.w3.org/2000/svg", "http://www.w3.org/1999/xlink"
+_G, _PATH, _USE, _DEFS = (f"{{{_NS}}}{t}" for t in ("g", "path", "use", "defs"))
+_HREF = f"{{{_XLINK}}}href"
+_CONTAINERS = {_G, f"{{{_NS}}}svg"}
+_D_TOKEN = re.compile(r"[MLQCz]|[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|\S")
+
+
+def _style(s: str | None) -> dict[str, str]:
+    out = {}
+    for decl in (s or "").split(";"):
+        k, _, v = decl.partition(":")
+        if k.strip():
+            out[k.strip()] = v.strip()
+    return out
+
+
+def _translate(d: str, dx: float, dy: float) -> str | None:
+    """Path data ``d`` (matplotlib's absolute M/L/Q/C/z) moved by (dx, dy); None if ``d``
+    uses anything else."""
+    out, pair = [], []
+    for tok in _D_TOKEN.findall(d):
+        if tok in "MLQCz":
+            if pair:
+                return None
+            out.append(tok)
+            continue
+        try:
+            pair.append(float(tok))
+        except ValueError:
+            return None
+        if len(pair) == 2:
+            out.append(f"{pair[0] + dx:.6g} {pair[1] + dy:.6g}")
+            pair = []
+    return None if pair else " ".join(out)
+
+
+def _flat(el) -> list:
+    """``el``'s children with attribute-less (or id-only) groups dissolved, recursively."""
+    out = []
+    for ch in el:
+        if ch.tag == _G and set(ch.attrib) <= {"id"}:
+            out.extend(_flat(ch))
+        else:
+            out.append(ch)
+    return out
+
+
+def _merge_runs(kids: list, marks: dict) -> list:
+    """Merge runs of sibling ``<use>`` markers (same marker, same style) into one path, and
+    runs of sibling paths that differ only in their data (grid lines, bars, ticks)."""
+    out: list = []
+    for ch in kids:
+        if ch.tag == _USE and set(ch.attrib) <= {_HREF, "x", "y", "style"}:
+            ref = marks.get((ch.get(_HREF) or "").lstrip("#"))
+            d = ref is not None and _translate(ref.get("d", ""), float(ch.get("x", 0)),
+                                               float(ch.get("y", 0)))
+            if d:
+                # the marker's own style wins over what it inherits from the <use>
+                st = {**_style(ch.get("style")), **_style(ref.get("style"))}
+                ch = ET.Element(_PATH, {"d": d, "style": "; ".join(
+                    f"{k}: {v}" for k, v in st.items())})
+        prev = out[-1] if out else None
+        if (ch.tag == _PATH and prev is not None and prev.tag == _PATH
+                and "id" not in ch.attrib and "id" not in prev.attrib and not len(ch)
+                and {k: v for k, v in ch.attrib.items() if k != "d"}
+                == {k: v for k, v in prev.attrib.items() if k != "d"}):
+            prev.set("d", prev.get("d", "") + " " + ch.get("d", ""))
+            continue
+        out.append(ch)
+    return out
+
+
+def _compact(el, marks: dict) -> None:
+    for ch in el:
+        if ch.tag in _CONTAINERS:
+            _compact(ch, marks)
+    if el.tag not in _CONTAINERS:
+        return
+    kids = _flat(el)
+    if (el.get("id") or "").startswith("matplotlib.axis"):
+        # grid lines (clipped paths) first, then tick marks, then labels: they never
+        # overlap each other, so the order within an axis does not change the picture
+        def rank(c) -> int:
+            if c.tag == _PATH and c.get("clip-path"):
+                return 0
+            return 1 if c.tag in (_USE, _DEFS) else 2
+        kids.sort(key=rank)
+    kids = _merge_runs(kids, marks)
+    el[:] = kids
+
+
+def compact_svg(svg: str) -> str:
+    """matplotlib's SVG with the same picture in fewer elements: no metadata, structural
+    groups dissolved, runs of identical markers / grid lines / ticks / bars merged into
+    single paths, whitespace between tags dropped. Text stays ``<text>``. Browsers and
+    WeasyPrint pay per element (WeasyPrint ~0.5 ms each), so this is most of the PDF's
+    drawing time."""
+    svg = svg[svg.index("<svg"):]
+    svg = re.sub(r"<metadata>.*?</metadata>\s*", "", svg, count=1, flags=re.S)
+    svg = re.sub(r">\s+<", "><", svg)
+    root = ET.fromstring(svg)
+    marks = {p.get("id"): p for d in root.iter(_DEFS) for p in d.iter(_PATH) if p.get("id")}
+    _compact(root, marks)
+    used = {u.get(_HREF, "").lstrip("#") for u in root.iter(_USE)}
+    for d in list(root.iter(_DEFS)):
+        for p in [p for p in d if p.tag == _PATH and p.get("id") and p.get("id") not in used]:
+            d.remove(p)
+    for parent in root.iter():
+        for d in [c for c in parent if c.tag == _DEFS and not len(c)]:
+            parent.remove(d)
+    out: list[str] = []
+    _write(root, out, top=True)
+    return "".join(out)
+
+
+def _qname(name: str) -> str:
+    if name.startswith(f"{{{_NS}}}"):
+        return name[len(_NS) + 2:]
+    if name.startswith(f"{{{_XLINK}}}"):
+        return "xlink:" + name[len(_XLINK) + 2:]
+    return name
+
+
+def _write(el, out: list[str], top: bool = False) -> None:
+    """Serialise (ElementTree's writer would need the global namespace-prefix map, which
+    other libraries change)."""
+    tag = _qname(el.tag)
+    attrs = "".join(f' {_qname(k)}="{escape(v)}"' for k, v in el.attrib.items())
+    if top:
+        attrs += f' xmlns="{_NS}" xmlns:xlink="{_XLINK}"'
+    text = escape(el.text, quote=False) if el.text else ""
+    if len(el) or text:
+        out.append(f"<{tag}{attrs}>{text}")
+        for ch in el:
+            _write(ch, out)
+        out.append(f"</{tag}>")
+    else:
+        out.append(f"<{tag}{attrs}/>")
+    if el.tail and not top:
+        out.append(escape(el.tail, quote=False))
+
+
 def new_figure(height: float, ncols: int = 1, width: float = WIDTH, **kw):
+    """A figure of ``ncols`` axes in a row. No layout engine: :func:`to_svg` places the axes
+    once with margins measured from their labels (:func:`fit_layout`), which costs a
+    fraction of matplotlib's constrained / tight layout (they draw the figure to measure)."""
     with matplotlib.rc_context(RC):
-        fig = Figure(figsize=(width, height), layout="constrained")
-        axes = fig.subplots(1, ncols, squeeze=False, **kw)[0]
-    return fig, list(axes)
+        fig = Figure(figsize=(width, height), layout=None)
+        axes = list(fig.subplots(1, ncols, squeeze=False, **kw)[0])
+    fig._lvm_axes = axes  # the axes fit_layout places
+    return fig, axes
+
+
+def add_colorbar(fig: Figure, mappable, *, shrink: float, label: str):
+    """A colourbar right of the figure's axes (placed by :func:`fit_layout`)."""
+    cax = fig.add_axes((0.9, 0.1, 0.02, 0.8))
+    cb = fig.colorbar(mappable, cax=cax, label=label)
+    fig._lvm_cbar = (cax, shrink)
+    return cb
+
+
+# ----------------------------------------------------------------- layout without a layout engine
+PAD = 3.0  # pt of white space around the outermost text
+CBAR_WIDTH, CBAR_GAP = 10.0, 12.0  # pt
+
+
+@lru_cache(maxsize=4096)
+def _text_extent(text: str, size: float, weight: str, rotation: float) -> tuple[float, float]:
+    """(width, height) in pt of a (possibly multi-line, rotated) label in DejaVu Sans."""
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import text_to_path
+
+    fp = FontProperties(family=RC["font.family"], size=size, weight=weight)
+    lines = text.split("\n")
+    w = max(text_to_path.get_text_width_height_descent(ln, fp, ismath=False)[0]
+            for ln in lines)
+    h = size * 1.2 * len(lines)
+    a = math.radians(rotation)
+    c, s_ = abs(math.cos(a)), abs(math.sin(a))
+    return w * c + h * s_, w * s_ + h * c
+
+
+def _extent(t) -> tuple[float, float]:
+    text = t.get_text()
+    if not text or not t.get_visible():
+        return 0.0, 0.0
+    return _text_extent(text, float(t.get_fontsize()), str(t.get_fontweight()),
+                        float(t.get_rotation()))
+
+
+def _ticks_extent(axis) -> tuple[float, float]:
+    """Largest (width, height) of an axis's tick labels as they will be drawn."""
+    ws = [_extent(t) for t in axis.get_majorticklabels()]
+    return (max(w for w, _ in ws), max(h for _, h in ws)) if ws else (0.0, 0.0)
+
+
+def _needs(ax) -> tuple[float, float, float, float]:
+    """Space (pt) ``ax`` needs outside its box: left, right, bottom, top."""
+    tick = 7.0  # tick length 3.5 + pad 3.5 (matplotlib's defaults)
+    wy, hy = _ticks_extent(ax.yaxis)
+    wx, hx = _ticks_extent(ax.xaxis)
+    left = (wy + tick if wy else 0.0) + (_extent(ax.yaxis.label)[0] + 4.0
+                                         if ax.get_ylabel() else 0.0) + PAD
+    bottom = (hx + tick if hx else 0.0) + (_extent(ax.xaxis.label)[1] + 4.0
+                                           if ax.get_xlabel() else 0.0) + PAD
+    off = ax.xaxis.get_offset_text()
+    if off.get_text():
+        bottom += _extent(off)[1]
+    top = max(_extent(ax.title)[1] + 6.0, hy / 2) + PAD
+    off = ax.yaxis.get_offset_text()
+    if off.get_text():
+        top += _extent(off)[1]
+    right = max(wx / 2, PAD) + PAD  # the last x tick label is centred on the axis end
+    return left, right, bottom, top
+
+
+def _spill(ax, renderer) -> tuple[float, float, float, float]:
+    """How far (pt) the texts and annotations inside ``ax`` reach beyond its box (only
+    those anchored near an edge are measured: a cell label in a heat map cannot spill)."""
+    if not ax.texts:
+        return 0.0, 0.0, 0.0, 0.0
+    k = 72.0 / ax.figure.dpi
+    x0, y0, x1, y1 = ax.get_window_extent(renderer).extents * k
+    near = 60.0  # pt
+    out = [0.0, 0.0, 0.0, 0.0]
+    for t in ax.texts:
+        if not t.get_visible() or not t.get_text():
+            continue
+        px, py = t.get_transform().transform(t.get_position()) * k
+        if x0 + near < px < x1 - near and y0 + near < py < y1 - near:
+            continue
+        if hasattr(t, "xy") and not t._check_xy(renderer):  # not drawn
+            continue
+        a, b, c, d = t.get_window_extent(renderer).extents * k
+        out = [max(out[0], x0 - a), max(out[1], c - x1), max(out[2], y0 - b),
+               max(out[3], d - y1)]
+    return tuple(out)
+
+
+def fit_layout(fig: Figure) -> None:
+    """Place the axes of a :func:`new_figure` (and its colourbar) with margins measured from
+    the tick labels, axis labels, titles and texts, without drawing the figure. Two passes:
+    axes with an equal aspect ratio change their limits (and so their labels) once placed,
+    and texts / titles wider than their axes are measured against the first placement."""
+    axes = getattr(fig, "_lvm_axes", None)
+    if not axes:
+        return
+    W, H = (float(v) * 72.0 for v in fig.get_size_inches())
+    cbar = getattr(fig, "_lvm_cbar", None)
+    sup = _extent(fig._suptitle)[1] + 6.0 if fig._suptitle is not None else 0.0
+    w = W / len(axes)
+    renderer = None
+    spill = [(0.0, 0.0, 0.0, 0.0)] * len(axes)
+    for npass in range(2):
+        need = []
+        for i, ax in enumerate(axes):
+            left, right, bottom, top = _needs(ax)
+            over = max(0.0, (_extent(ax.title)[0] - w) / 2)  # a title wider than its axes
+            sl, sr, sb, st = spill[i]
+            need.append((max(left, over + PAD, sl + PAD), max(right, over + PAD, sr + PAD),
+                         max(bottom, sb + PAD), max(top, st + PAD)))
+        bottom = max(n[2] for n in need)
+        top = max(n[3] for n in need) + sup
+        gaps = [need[i][1] + need[i + 1][0] for i in range(len(axes) - 1)]
+        right = need[-1][1]
+        if cbar is not None:
+            cax, _shrink = cbar
+            cw, _ = _ticks_extent(cax.yaxis)
+            right = max(right, CBAR_GAP) + CBAR_WIDTH + cw + 7.0 + (
+                _extent(cax.yaxis.label)[0] + 4.0 if cax.get_ylabel() else 0.0) + PAD
+        w = max((W - need[0][0] - sum(gaps) - right) / len(axes), 10.0)
+        h = max(H - bottom - top, 10.0)
+        x = need[0][0]
+        for i, ax in enumerate(axes):
+            ax.set_position((x / W, bottom / H, w / W, h / H))
+            x += w + (gaps[i] if i < len(gaps) else 0.0)
+        if cbar is not None:
+            cax, shrink = cbar
+            x0 = x + max(need[-1][1], CBAR_GAP)
+            ch = h * shrink
+            cax.set_position((x0 / W, (bottom + (h - ch) / 2) / H, CBAR_WIDTH / W, ch / H))
+        aspect = [ax for ax in axes if ax.get_aspect() != "auto"]
+        for ax in aspect:
+            ax.apply_aspect()
+        if npass:
+            break
+        wide = any(_extent(ax.title)[0] > w for ax in axes)
+        texts = any(ax.texts for ax in axes)
+        if not (aspect or wide or texts):
+            break  # nothing in the first placement changes what the axes need
+        if texts:
+            renderer = fig._get_renderer()  # text metrics only, no drawing
+            spill = [_spill(ax, renderer) for ax in axes]
 
 
 def _rc(func):
@@ -143,7 +433,7 @@ def plot_layout(stations: np.ndarray, station_ids: Sequence[str], points: np.nda
         ax.set_aspect("equal", adjustable="datalim")
     a1.legend(loc="best", framealpha=0.8)
     if sc is not None:
-        fig.colorbar(sc, ax=[a1, a2], shrink=0.8, label=value_label)
+        add_colorbar(fig, sc, shrink=0.8, label=value_label)
     return to_svg(fig, "layout", title)
 
 
@@ -261,7 +551,7 @@ def plot_correlation(names: Sequence[str], corr: np.ndarray,
     ax.set_xlabel("parameter")
     ax.set_ylabel("parameter")
     ax.set_title(title)
-    fig.colorbar(im, ax=ax, shrink=0.85, label="correlation coefficient")
+    add_colorbar(fig, im, shrink=0.85, label="correlation coefficient")
     return to_svg(fig, "correlation", title)
 
 
@@ -307,7 +597,7 @@ def plot_pdop_map(stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
         ax.set_aspect("equal", adjustable="box")
         ax.grid(False)
     if cf is not None:
-        fig.colorbar(cf, ax=axes, shrink=0.85, label="PDOP (dimensionless, clipped at 6)")
+        add_colorbar(fig, cf, shrink=0.85, label="PDOP (dimensionless, clipped at 6)")
     return to_svg(fig, "pdop_map", title)
 
 
@@ -477,6 +767,13 @@ def plot_drift(numbers: Sequence[int], ids: Sequence[str], disp: np.ndarray, unc
     ax.legend(ncols=min(nst, 6), loc="upper left", title="station / transmitter", fontsize=6.5)
     ax.margins(y=0.2)
     return to_svg(fig, "drift", title)
+
+
+def warm_up() -> None:
+    """Draw a small figure once: matplotlib's font lookup, text metrics and SVG backend are
+    loaded on first use (about a second in a new process); see ``service.reports.pdf``."""
+    plot_convergence([{"iteration": 0, "cost": 10.0, "step_norm": None},
+                      {"iteration": 1, "cost": 1.0, "step_norm": 0.1}], title="warm-up")
 
 
 def svg_ids(html: str) -> list[str]:

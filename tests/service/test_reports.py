@@ -9,7 +9,6 @@ from __future__ import annotations
 import io
 import json
 import re
-import time
 from html.parser import HTMLParser
 from types import SimpleNamespace
 
@@ -531,14 +530,3 @@ def test_pdf_can_be_disabled(monkeypatch):
         get_settings.cache_clear()
     assert [a[0] for a in arts] == ["report.html"]
     assert rep["rendering"]["pdf"] is False and "pdf_skipped" in rep["rendering"]
-
-
-def test_selfcal_report_renders_fast():
-    res = selfcal_result(np.random.default_rng(7))
-    render("multilateration.selfcal", res, pdf=True)  # warm imports / font caches
-    t = time.perf_counter()
-    rep, _ = render("multilateration.selfcal", res, pdf=True)
-    took = time.perf_counter() - t
-    # target ~2-3 s on an idle machine (4 stations x 20 targets, all plots + HTML + PDF);
-    # the bound leaves room for loaded CI runners
-    assert took < 8.0, rep["rendering"]

@@ -109,7 +109,8 @@ def _replay(args) -> int:
 
     rows = replay_network(args.network)
     print(json.dumps(rows, indent=2))
-    return 0 if rows and all(r["reproduced"] for r in rows) else 1
+    return 0 if rows and all(r["reproduced"] and r.get("verdict_reproduced") is not False
+                             for r in rows) else 1
 
 
 def _submit(args) -> int:

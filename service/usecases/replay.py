@@ -35,6 +35,9 @@ class ReplayResult:
     max_covariance_difference: float | None  # relative to the largest variance
     software_then: str | None
     message: str
+    # the QA verdict recomputed with the recorded tolerances equals the recorded one
+    # (None: the version has no recorded verdict)
+    verdict_reproduced: bool | None = None
 
 
 def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
@@ -55,6 +58,7 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
         head = {"network_id": v.network_id, "number": v.number, "status": v.status,
                 "software_then": (v.solver or {}).get("version")}
         job_id = v.job_id
+        verdict_then, qa_then = v.qa_verdict, v.qa or {}
     if not intact:
         return ReplayResult(**head, inputs_intact=False, reproduced=False, identical=False,
                             max_parameter_difference=None, max_covariance_difference=None,
@@ -73,12 +77,29 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
     fresh_bytes = (json.dumps(json.loads(json.dumps(new.parameters)), sort_keys=True),
                    pack(np.asarray(new.covariance, float))[3], new.variance_factor, new.dof)
     same = fresh_bytes == stored_bytes
+    verdict_ok = _verdict_reproduced(ctx, outcome, verdict_then, qa_then)
     msg = ("reproduced" if ok else "NOT reproduced") + (
         " bit for bit" if same else "") + (
         f": max parameter difference {dp:.2e}, max covariance difference {dc:.2e} (relative)")
+    if verdict_ok is not None:
+        msg += (f"; QA verdict {verdict_then.upper()} reproduced" if verdict_ok else
+                f"; QA verdict {verdict_then.upper()} NOT reproduced")
     return ReplayResult(**head, inputs_intact=True, reproduced=ok, identical=same,
                         max_parameter_difference=dp, max_covariance_difference=dc,
-                        message=msg)
+                        message=msg, verdict_reproduced=verdict_ok)
+
+
+def _verdict_reproduced(ctx, outcome, verdict_then: str | None, qa_then: dict) -> bool | None:
+    """Rebuild the job's QA checks (no rendering) with the tolerances recorded on the
+    version and compare the verdict with the recorded one."""
+    if verdict_then is None:
+        return None
+    from service.reports.checks import build_job_report
+    from service.reports.render import build_context
+
+    tol = qa_then.get("tolerances") or (ctx.network or {}).get("tolerances")
+    report = build_job_report(ctx.kind, outcome.result, tol, build_context(ctx))
+    return report["verdict"]["status"] == verdict_then
 
 
 def _parameter_vector(parameters: dict) -> list[float]:

@@ -173,6 +173,12 @@ def test_fail_candidate_override_approve_activate_walkthrough(client):
     assert _stored_state_at(v["id"]) == {changed_at}  # all three stored documents current
     again = client.get(base + "/report.pdf")
     assert again.content == pdf.content and again.headers["etag"] == pdf.headers["etag"]
+    # replay recomputes the verdict with the recorded tolerances: FAIL again
+    from service.usecases.replay import replay_network
+
+    (row,) = replay_network(net)
+    assert row["reproduced"] and row["verdict_reproduced"] is True, row
+    assert "QA verdict FAIL reproduced" in row["message"]
 
 
 def test_worker_refreshes_reports_after_a_transition(client, monkeypatch):

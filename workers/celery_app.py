@@ -54,5 +54,7 @@ app = get_celery()
 def _fresh_engine(**_kwargs) -> None:
     """Forked pool processes must not reuse the parent's database connections."""
     from service.db.engine import reset_engine
+    from service.reports.pdf import warm_up
 
     reset_engine()
+    warm_up()  # one-off rendering costs paid before the first job (bench/README.md)

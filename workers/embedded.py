@@ -71,7 +71,13 @@ class EmbeddedRunner:
         signal.signal(signal.SIGTERM, self._on_term)
         signal.signal(signal.SIGINT, self._on_term)
         idle = get_settings().poll_interval_s
-        log.info("embedded runner %s polling %s", self.name, get_settings().sqlalchemy_url)
+        from sqlalchemy.engine import make_url
+
+        from service.reports.pdf import warm_up
+
+        url = make_url(get_settings().sqlalchemy_url).render_as_string(hide_password=True)
+        log.info("embedded runner %s polling %s", self.name, url)
+        warm_up()  # one-off rendering costs paid before the first job (bench/README.md)
         while not self.stopping:
             try:
                 if not self.run_once() and not backfill_version_reports():

@@ -15,6 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from metrology.adjustment.coverage import (
+    PROBABILITY,
+    coverage_dof,
+    coverage_factor,
+    welch_satterthwaite,
+)
 from service.reports import checks as C
 
 log = logging.getLogger(__name__)
@@ -230,8 +236,9 @@ def _reference_fig(result: Mapping[str, Any], tol: Mapping[str, Any], notes: lis
     def col(key: str) -> np.ndarray:
         return _column(refs, key)
     return [_fig("reference", "Errors at reference points",
-                 "|measured − known| (bars, µm) against the expanded uncertainty U (k = 2, "
-                 "black ticks); E_n = |e| / U annotated; red: E_n above the tolerance.",
+                 "|measured − known| (bars, µm) against the 95 % expanded uncertainty U along "
+                 "the error (k from F(0.95; 3, dof), black ticks); E_n annotated; red: E_n "
+                 "above the tolerance.",
                  lambda: P.plot_reference(ids, col("error_norm"), col("expanded_uncertainty"),
                                           col("en"), limit=tol["max_en"]), notes)]
 
@@ -465,6 +472,8 @@ def _drift_fig(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]],
     rids, rpos, rsg = C.version_stations(items[ref])
     if rpos is None:
         return None
+    dofs = {n: coverage_dof(C.num(items[n].get("variance_factor")), C.num(items[n].get("dof")))
+            for n in nums}
     disp = np.full((len(nums), len(rids)), np.nan)
     unc = np.full_like(disp, np.nan)
     for a, n in enumerate(nums):
@@ -476,10 +485,13 @@ def _drift_fig(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]],
                 i = ids.index(sid)
                 d = pos[i] - rpos[s]
                 nd = float(np.linalg.norm(d))
-                s2 = np.nan_to_num(sg[i] if sg is not None else np.zeros(3)) ** 2 + \
-                    np.nan_to_num(rsg[s] if rsg is not None else np.zeros(3)) ** 2
-                u = math.sqrt(float(d**2 @ s2) / nd**2) if nd > 0 else 0.0
-                disp[a, s], unc[a, s] = nd, 2 * u
+                e2 = d**2 / nd**2 if nd > 0 else np.full(3, 1 / 3)
+                ua2 = float(e2 @ np.nan_to_num(sg[i] if sg is not None else np.zeros(3)) ** 2)
+                ub2 = float(e2 @ np.nan_to_num(rsg[s] if rsg is not None else np.zeros(3)) ** 2)
+                u = math.sqrt(ua2 + ub2) if nd > 0 else 0.0
+                nu = welch_satterthwaite([ua2, ub2], [dofs[n], dofs[ref]]) if u else math.inf
+                disp[a, s], unc[a, s] = nd, coverage_factor(PROBABILITY, 1, nu) * u
     return _fig("drift", "Drift timeline", f"Displacement of each station from version {ref} "
-                "(µm) with its expanded (k = 2) uncertainty, per version.",
+                "(µm) with its 95 % expanded uncertainty (Student t at the versions' dof), "
+                "per version.",
                 lambda: P.plot_drift(nums, rids, disp, unc, ref), notes)

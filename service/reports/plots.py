@@ -733,7 +733,7 @@ def plot_reference(ids: Sequence[str], err: np.ndarray, U: np.ndarray, en: np.nd
               for e in en]
     ax.bar(x, err * 1e3, width=0.55, color=colors, label="|error|")
     ax.scatter(x, U * 1e3, marker="_", s=300, color="black", linewidths=2,
-               label="U (k = 2)", zorder=3)
+               label="U (95 %)", zorder=3)
     for i in range(k):
         if np.isfinite(en[i]):
             top = np.nanmax([err[i], U[i]]) * 1e3
@@ -752,7 +752,7 @@ def plot_reference(ids: Sequence[str], err: np.ndarray, U: np.ndarray, en: np.nd
 def plot_drift(numbers: Sequence[int], ids: Sequence[str], disp: np.ndarray, unc: np.ndarray,
                ref_number: int, title: str = "Drift per station") -> str:
     """Displacement |B(v) − B(ref)| (mm -> µm) per station over version numbers, with
-    expanded (k = 2) uncertainty bars. ``disp``/``unc`` shape (versions, stations)."""
+    95 % expanded uncertainty bars. ``disp``/``unc`` shape (versions, stations)."""
     fig, (ax,) = new_figure(2.9)
     x = np.asarray(numbers, float)
     nst = disp.shape[1]

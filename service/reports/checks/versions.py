@@ -21,6 +21,12 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from metrology.adjustment.coverage import (
+    PROBABILITY,
+    coverage_dof,
+    coverage_factor,
+    welch_satterthwaite,
+)
 from service.reports.checks.adjustment import (
     global_test_check,
     parameter_sigma_check,
@@ -105,6 +111,10 @@ def drift_check(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]]
     if pos is None or ppos is None:
         return not_applicable("drift", "station positions missing in a version",
                               comparison="<=", threshold=tol["max_en"]), None
+    # 95 % expanded uncertainty of the move along its direction: Student t at the
+    # Welch-Satterthwaite dof of the two versions' s0^2-scaled variances (docs/DESIGN.md 5)
+    f_this = coverage_dof(num(version.get("variance_factor")), num(version.get("dof")))
+    f_prev = coverage_dof(num(p.get("variance_factor")), num(p.get("dof")))
     rows = []
     for i, sid in enumerate(ids):
         if sid not in pids:
@@ -112,12 +122,17 @@ def drift_check(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]]
         j = pids.index(sid)
         d = pos[i] - ppos[j]
         nd = float(np.linalg.norm(d))
-        s2 = (np.nan_to_num(sg[i]) ** 2 if sg is not None else np.zeros(3)) + (
-            np.nan_to_num(psg[j]) ** 2 if psg is not None else np.zeros(3))
-        u = float(np.sqrt(d**2 @ s2) / nd) if nd > 0 else float(np.sqrt(s2.mean()))
-        U = 2 * u
+        a2 = np.nan_to_num(sg[i]) ** 2 if sg is not None else np.zeros(3)
+        b2 = np.nan_to_num(psg[j]) ** 2 if psg is not None else np.zeros(3)
+        e = d / nd if nd > 0 else np.full(3, 1 / np.sqrt(3))
+        ua2, ub2 = float(e**2 @ a2), float(e**2 @ b2)
+        u = float(np.sqrt(ua2 + ub2))
+        nu = welch_satterthwaite([ua2, ub2], [f_this, f_prev]) if u > 0 else np.inf
+        k = coverage_factor(PROBABILITY, 1, nu)
+        U = k * u
         rows.append({"station": sid, "dx": num(d[0]), "dy": num(d[1]), "dz": num(d[2]),
                      "drift": nd, "expanded_uncertainty": U if U > 0 else None,
+                     "coverage_factor": k, "dof": num(nu),
                      "en": nd / U if U > 0 else None})
     ens = [r["en"] for r in rows if r["en"] is not None]
     table = {"id": "drift", "title": f"Change since version {p['number']}",
@@ -126,7 +141,8 @@ def drift_check(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]]
                          {"key": "dy", "label": "Δy", "unit": "mm"},
                          {"key": "dz", "label": "Δz", "unit": "mm"},
                          {"key": "drift", "label": "|Δ|", "unit": "mm"},
-                         {"key": "expanded_uncertainty", "label": "U (k=2)", "unit": "mm"},
+                         {"key": "expanded_uncertainty", "label": "U (95 %)", "unit": "mm"},
+                         {"key": "coverage_factor", "label": "k"},
                          {"key": "en", "label": "|Δ| / U"}],
              "rows": rows, "total_rows": len(rows),
              "note": "Same datum assumed; datum-fixed coordinates have σ = 0."}

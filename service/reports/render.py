@@ -96,20 +96,29 @@ def splice_state(html: str, state: Mapping[str, Any]) -> str | None:
 
 
 # --------------------------------------------------------------------------- provenance
-def read_audit_head() -> dict[str, Any]:
-    """The audit chain head (seq, hash) read now, read-only; or why it is unavailable."""
+def read_audit_head(db: Any = None) -> dict[str, Any]:
+    """The audit chain head (seq, hash) read now, read-only; or why it is unavailable.
+
+    ``db``: the caller's session, if it has one. A request must pass its own: on SQLite
+    every transaction begins IMMEDIATE, so a second transaction of the same process would
+    wait for the request's lock until the busy timeout (30 s)."""
     try:
         from sqlalchemy import select
 
         from service.db.engine import unit_of_work
         from service.db.models import AuditHead
 
-        with unit_of_work() as db:
-            head = db.execute(select(AuditHead).where(AuditHead.id == 1)).scalar_one_or_none()
+        def read(s) -> dict[str, Any]:
+            head = s.execute(select(AuditHead).where(AuditHead.id == 1)).scalar_one_or_none()
             if head is None:
                 return {"available": False, "reason": "audit head row missing"}
             return {"available": True, "seq": int(head.seq), "hash": head.hash,
                     "read_at": _now(), "verified": False}
+
+        if db is not None:
+            return read(db)
+        with unit_of_work() as own:
+            return read(own)
     except Exception as exc:  # reports must not fail on a DB hiccup; they say so
         return {"available": False, "reason": f"{exc.__class__.__name__}: {exc}"[:300]}
 

@@ -140,7 +140,7 @@ def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> 
 
 def _failed_job_report(job: Job, fmt: Fmt, stem: str, db: Session) -> Response:
     """The report of a failed job, built now from the job row (small, no figures)."""
-    from service.reports.render import render_failed_job_report
+    from service.reports.render import read_audit_head, render_failed_job_report
 
     net = db.get(NetworkRow, job.network_id)
     sess = db.get(MeasurementSession, job.session_id)
@@ -157,7 +157,7 @@ def _failed_job_report(job: Job, fmt: Fmt, stem: str, db: Session) -> Response:
     report, arts = render_failed_job_report(
         {"id": job.id, "kind": job.kind, "error": job.error, "attempts": job.attempts,
          "calibration": calibration}, network=network, session=session,
-        html=fmt != "json", pdf=fmt == "pdf")
+        audit=read_audit_head(db), html=fmt != "json", pdf=fmt == "pdf")
     if fmt == "json":
         return _send("json", json.dumps(report, ensure_ascii=False).encode(), stem)
     content = dict((name, body) for name, _t, body in arts)[f"report.{fmt}"]

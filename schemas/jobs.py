@@ -48,6 +48,10 @@ class JobOut(BaseModel):
     qa_verdict: QaVerdict | None = Field(
         None, description="Verdict of the job's QA report: 'fail' for a failed job (its "
         "report explains the failure), null while the job is not finished.")
+    report: Literal["pending", "ready", "failed"] | None = Field(
+        None, description="The job's HTML / PDF documents (and its version's report): "
+        "rendered after the job succeeded; 'failed' is retried. The JSON report with the "
+        "verdict is there as soon as the job succeeded. Null while not succeeded.")
     links: dict[str, str]
 
 

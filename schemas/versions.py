@@ -59,6 +59,10 @@ class CovarianceInfo(BaseModel):
 class VersionOut(VersionSummary):
     """A version with everything but the covariance matrix (GET .../covariance has it)."""
 
+    report: Literal["pending", "ready", "failed"] | None = Field(
+        None, description="The version's documents (JSON / HTML / PDF report): rendered "
+        "right after its job succeeded; 409 report_pending with Retry-After until ready.")
+
     parameters: dict[str, Any]
     parameter_names: list[str]
     datum: dict[str, Any]

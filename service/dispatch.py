@@ -24,6 +24,7 @@ from service.usecases.jobs import versions_needing_reports
 
 log = logging.getLogger(__name__)
 TASK_NAME = "lvmcal.run_job"
+RENDER_TASK = "lvmcal.render_report"
 
 
 def publish_job(job_id: str) -> bool:
@@ -46,6 +47,22 @@ def publish_job(job_id: str) -> bool:
     return True
 
 
+def publish_report(job_id: str) -> bool:
+    """Distributed: send the rendering of a succeeded job's documents to the workers (after
+    the jobs already queued); best effort: the reconciler re-sends due renderings."""
+    if not get_settings().distributed:
+        return True
+    try:
+        from workers.celery_app import get_celery
+
+        get_celery().send_task(RENDER_TASK, args=[job_id])
+        return True
+    except Exception:
+        log.warning("publishing the report of job %s failed; the reconciler will retry",
+                    job_id, exc_info=True)
+        return False
+
+
 def jobs_to_republish(limit: int = 100) -> list[str]:
     """Queued jobs never sent or sent too long ago, and running jobs gone silent."""
     s = get_settings()
@@ -58,6 +75,20 @@ def jobs_to_republish(limit: int = 100) -> list[str]:
             and_(Job.status == "running",
                  Job.heartbeat_at < now - timedelta(seconds=s.stale_after_s)),
         )).order_by(Job.queued_at).limit(limit)
+        return list(db.execute(stmt).scalars())
+
+
+def renderings_to_republish(limit: int = 20) -> list[str]:
+    """Succeeded jobs whose documents are still due ``requeue_after_s`` after the job
+    finished (or after their last claim)."""
+    from service.usecases.reports import _due
+
+    s = get_settings()
+    old = utcnow() - timedelta(seconds=s.requeue_after_s)
+    with unit_of_work() as db:
+        stmt = select(Job.id).where(_due(), Job.finished_at < old, or_(
+            Job.report_claimed_at.is_(None), Job.report_claimed_at < old)
+        ).order_by(Job.finished_at).limit(limit)
         return list(db.execute(stmt).scalars())
 
 
@@ -82,6 +113,9 @@ def reconcile_once() -> int:
     sent = 0
     for job_id in jobs_to_republish():
         sent += publish_job(job_id)
+    # renderings due and not claimed for a while (their message lost, their renderer dead)
+    for job_id in renderings_to_republish():
+        publish_report(job_id)
     if versions_needing_reports(limit=1):
         from workers.celery_app import get_celery
 

@@ -1,5 +1,8 @@
 """The embedded job runner: polls the jobs table, needs no broker.
 
+Jobs come first; when none waits, the runner renders the documents of succeeded jobs
+(:mod:`service.usecases.reports`), then refreshes version reports.
+
 Several runners (processes, machines sharing the database) can poll at once: a job is
 claimed by a conditional update, so each runs exactly once. The time limit is enforced
 with SIGALRM; SIGTERM lets the current job finish, then the runner exits.
@@ -22,6 +25,7 @@ from service.usecases.jobs import (
     claimable_job_ids,
     execute_job,
 )
+from service.usecases.reports import render_due_reports
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +84,10 @@ class EmbeddedRunner:
         warm_up()  # one-off rendering costs paid before the first job (bench/README.md)
         while not self.stopping:
             try:
-                if not self.run_once() and not backfill_version_reports():
+                # jobs first; documents (HTML / PDF) when no job waits; then version
+                # reports to bring up to their versions' state
+                if (not self.run_once() and not render_due_reports()
+                        and not backfill_version_reports()):
                     time.sleep(idle)
             except Exception:
                 log.exception("runner pass failed; retrying")

@@ -8,6 +8,7 @@ import socket
 from celery.exceptions import SoftTimeLimitExceeded
 
 from service.usecases.jobs import JobTimeout, backfill_version_reports, execute_job
+from service.usecases.reports import render_due_reports, render_report
 from workers.celery_app import app
 
 
@@ -17,8 +18,23 @@ def worker_name() -> str:
 
 @app.task(name="lvmcal.run_job", bind=True, acks_late=True)
 def run_job(self, job_id: str) -> str:
-    """Run job ``job_id`` once; a duplicate delivery finds it claimed or finished and skips."""
-    return execute_job(job_id, worker_name(), timeout_errors=(JobTimeout, SoftTimeLimitExceeded))
+    """Run job ``job_id`` once; a duplicate delivery finds it claimed or finished and skips.
+    A succeeded job's documents are queued behind the jobs already waiting."""
+    outcome = execute_job(job_id, worker_name(),
+                          timeout_errors=(JobTimeout, SoftTimeLimitExceeded))
+    if outcome == "succeeded":
+        from service.dispatch import publish_report
+
+        publish_report(job_id)
+    return outcome
+
+
+@app.task(name="lvmcal.render_report", acks_late=True)
+def render_job_report(job_id: str | None = None) -> str:
+    """Render the documents of job ``job_id`` (or of the oldest due job); idempotent."""
+    if job_id is None:
+        return str(render_due_reports())
+    return render_report(job_id)
 
 
 @app.task(name="lvmcal.backfill_version_reports", acks_late=True)

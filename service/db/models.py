@@ -128,6 +128,12 @@ class Job(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     duration_s: Mapped[float | None] = mapped_column(Float)
     error: Mapped[dict | None] = mapped_column(JSONType)
+    # the job's HTML / PDF documents (and its version's): rendered after it succeeded, as a
+    # work item of their own (migration 0005): pending -> rendering -> ready | failed
+    report_status: Mapped[str | None] = mapped_column(String(16), index=True)
+    report_attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    report_claimed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    report_error: Mapped[dict | None] = mapped_column(JSONType)
 
     __table_args__ = (
         CheckConstraint(

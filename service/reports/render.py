@@ -16,6 +16,7 @@ current state (status, approval, activation, overrides) into a stored version re
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import time
@@ -208,27 +209,57 @@ def build_context(ctx: Any) -> dict[str, Any]:
     return out
 
 
-def render_job_report(ctx: Any, outcome: Any, *, audit: Mapping[str, Any] | None = None,
-                      pdf: bool | None = None
-                      ) -> tuple[dict[str, Any], list[tuple[str, str, bytes]]]:
-    """QA report of a finished job: (report JSON dict, [(name, media type, bytes)]).
+def build_job_qa(ctx: Any, result: Mapping[str, Any], *,
+                 audit: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON QA report of a finished job (checks, verdict, tables, provenance; no
+    figures): what the job stores when it succeeds. Cheap (milliseconds): the documents
+    are rendered from it later (:func:`render_job_documents`), so the verdict of every
+    rendering is this one.
 
-    ``ctx`` is a :class:`service.usecases.compute.JobContext`, ``outcome`` an ``Outcome``
-    (its ``result`` dict is the engine result as stored). ``audit`` overrides the audit head
-    (default: read from the database now). ``pdf`` overrides ``settings.reports_pdf``.
-    Artifacts: ``report.html`` and (unless disabled) ``report.pdf``.
+    ``ctx`` is a :class:`service.usecases.compute.JobContext`, ``result`` the engine result
+    as stored; ``audit`` overrides the audit head (default: read from the database now).
     """
-    t0 = time.perf_counter()
     context = build_context(ctx)
     network = getattr(ctx, "network", None) or {}
-    report = C.build_job_report(ctx.kind, outcome.result, network.get("tolerances"), context)
+    report = C.build_job_report(ctx.kind, result, network.get("tolerances"), context)
     report["provenance"] = provenance(network=network, session=getattr(ctx, "session", None),
                                       job_id=getattr(ctx, "job_id", None),
                                       calibration=getattr(ctx, "calibration", None),
                                       audit=audit if audit is not None else read_audit_head(),
                                       upload=getattr(ctx, "upload", None))
-    figures, notes = job_figures(ctx.kind, outcome.result, report, context)
-    return finish(report, figures, notes, pdf=pdf, t0=t0)
+    report["rendering"] = {"status": "pending"}
+    return Report.model_validate(report).model_dump(mode="json")
+
+
+def render_job_documents(ctx: Any, result: Mapping[str, Any], report: Mapping[str, Any], *,
+                         pdf: bool | None = None
+                         ) -> tuple[dict[str, Any], list[tuple[str, str, bytes]]]:
+    """Figures, HTML and (unless disabled) PDF of a job from its stored JSON QA report
+    (:func:`build_job_qa`): the checks and the verdict are taken as they are, only the
+    figures are added. Returns (the report with its figures, [(name, media type, bytes)]):
+    ``report.json``, ``report.html`` and ``report.pdf``."""
+    t0 = time.perf_counter()
+    rep = copy.deepcopy(dict(report))
+    rep.pop("rendering", None)
+    figures, notes = job_figures(ctx.kind, result, rep, build_context(ctx))
+    rep, artifacts = finish(rep, figures, notes, pdf=pdf, t0=t0)
+    rep["rendering"]["status"] = "ready"
+    artifacts.insert(0, ("report.json", JSON_TYPE,
+                         json.dumps(rep, ensure_ascii=False).encode()))
+    return rep, artifacts
+
+
+def render_job_report(ctx: Any, outcome: Any, *, audit: Mapping[str, Any] | None = None,
+                      pdf: bool | None = None
+                      ) -> tuple[dict[str, Any], list[tuple[str, str, bytes]]]:
+    """QA report of a finished job in one step (:func:`build_job_qa` then
+    :func:`render_job_documents`): (report JSON dict, [(name, media type, bytes)]).
+    ``outcome`` is an ``Outcome`` (its ``result`` dict is the engine result as stored);
+    ``pdf`` overrides ``settings.reports_pdf``. Used by examples and tests; the service
+    stores the JSON at once and renders the documents as a separate work item."""
+    qa = build_job_qa(ctx, outcome.result, audit=audit)
+    report, artifacts = render_job_documents(ctx, outcome.result, qa, pdf=pdf)
+    return report, [a for a in artifacts if a[0] != "report.json"]
 
 
 def render_version_report(version: Mapping[str, Any],

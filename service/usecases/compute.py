@@ -1,5 +1,6 @@
 """From a claimed job to its stored outcome: parse the verbatim upload, run the numerical
-core, build the QA report, then (in the caller's transaction) store everything."""
+core, build the JSON QA report (the verdict), then (in the caller's transaction) store
+everything. The HTML / PDF documents come later (:mod:`service.usecases.reports`)."""
 
 from __future__ import annotations
 
@@ -92,16 +93,14 @@ def load_context(job_id: str) -> JobContext:
 
 
 def compute_job(job_id: str) -> Outcome:
-    """Pure computation of a job (no writes). Raises MetrologyError on unsolvable data."""
+    """Pure computation of a job (no writes): the runner, then the JSON QA report (checks
+    and verdict, milliseconds). The HTML / PDF documents are rendered after the job
+    succeeded (:mod:`service.usecases.reports`). Raises MetrologyError on unsolvable data."""
     ctx = load_context(job_id)
     outcome = runners()[ctx.kind](ctx)
-    try:
-        from service.reports import render_job_report
-    except ImportError:  # reports package not installed in this build
-        return outcome
-    report, artifacts = render_job_report(ctx, outcome)
-    outcome.report = report
-    outcome.artifacts.extend(artifacts)
+    from service.reports.render import build_job_qa
+
+    outcome.report = build_job_qa(ctx, outcome.result)
     return outcome
 
 
@@ -143,12 +142,14 @@ def store_outcome(db: Session, claim, outcome: Outcome) -> str | None:
 
 
 def mark_succeeded(db: Session, claim) -> None:
-    """Finish a job whose outcome is stored: status, timings and the job.succeeded event."""
+    """Finish a job whose outcome is stored: status, timings and the job.succeeded event;
+    its documents become a pending rendering (``report_status``)."""
     job = db.get(Job, claim.job_id)
     summary = db.execute(select(JobResult.summary).where(JobResult.job_id == job.id)
                          ).scalar_one()
     now = utcnow()
     job.status, job.finished_at, job.error = "succeeded", now, None
+    job.report_status, job.report_attempts, job.report_claimed_at = "pending", 0, None
     job.duration_s = (now - job.started_at).total_seconds()
     append_event(db, actor=f"worker:{claim.worker}", action="job.succeeded", subject_type="job",
                  subject_id=job.id, network_id=job.network_id,

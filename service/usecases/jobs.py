@@ -147,18 +147,13 @@ def execute_job(job_id: str, worker: str,
             if time.monotonic() - t0 > settings.job_time_limit_s:
                 # backstop: a time-limit signal swallowed by library code still fails the job
                 raise JobTimeout("time limit exceeded")
-            # 1. result + version (job still running), 2. the version's report rendered
-            # outside any transaction, 3. succeeded: a client that sees the job succeeded
-            # finds every document; a crash between the steps re-runs idempotently.
+            # result + version + JSON QA report + succeeded in one transaction; the
+            # documents (HTML, PDF, the version's report) are a pending work item of their
+            # own (service.usecases.reports), never on the job's critical path
             with unit_of_work() as db:
                 if not _still_owned(db, claim):
                     return "lost"
-                version_id = store_outcome(db, claim, outcome)
-            if version_id:
-                _store_version_report(version_id)
-            with unit_of_work() as db:
-                if not _still_owned(db, claim):
-                    return "lost"
+                store_outcome(db, claim, outcome)
                 mark_succeeded(db, claim)
         return "succeeded"
     except MetrologyError as exc:

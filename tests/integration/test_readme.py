@@ -73,7 +73,8 @@ def test_readme_walkthrough_runs_as_written(live_env, tmp_path):
             actions = {e["action"]: e for e in items}
             assert {"version.approved", "version.activated"} <= set(actions), actions.keys()
             assert "25 um" in json.dumps(actions["version.approved"]["details"])
-            report = c.get("/v1/networks/cell-8/versions/1/report.json").json()
+            report = wait_for(lambda: (r := c.get("/v1/networks/cell-8/versions/1/report.json"))
+                              .status_code == 200 and r.json(), 60, "the version report")
             assert report["verdict"]["status"] == "fail"
             assert "25 um process budget" in json.dumps(report)
         assert (open("/tmp/v1.pdf", "rb").read(5) == b"%PDF-")

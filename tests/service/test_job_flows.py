@@ -8,6 +8,7 @@ import pytest
 from scipy import stats
 
 from service.usecases.jobs import execute_job
+from service.usecases.reports import render_report
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
 from tests.support.wmps_sessions import measure_upload, orientation_upload
 
@@ -18,7 +19,8 @@ def _run(client, body: dict) -> dict:
     r = client.post("/v1/sessions", json=body)
     assert r.status_code == 202, r.text
     job_id = r.json()["job"]["id"]
-    assert execute_job(job_id, "test-worker") in ("succeeded", "failed")
+    if execute_job(job_id, "test-worker") == "succeeded":
+        render_report(job_id)  # the documents, as the runner renders them next
     return client.get(f"/v1/jobs/{job_id}").json()
 
 
@@ -95,29 +97,6 @@ def test_wrong_kind_for_network_is_refused(client, network):
     _, body = orientation_upload(network, seed=1)
     r = client.post("/v1/sessions", json=body)
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "kind"
-
-
-def test_version_report_is_backfilled_when_the_worker_died_before_rendering(client, network,
-                                                                            monkeypatch):
-    from service.usecases import jobs
-
-    monkeypatch.setattr(jobs, "_store_version_report", lambda _vid: None)  # "dies" here
-    rng = np.random.default_rng(2)
-    st, home, tg = selfcal_truth(rng, m=15)
-    job = _run(client, selfcal_upload(network, relative_lengths(st, home, tg, 0.001, rng),
-                                      0.001, nominal=st))
-    assert job["status"] == "succeeded"
-    assert client.get(f"/v1/networks/{network}/versions/1/report.json").status_code == 404
-    monkeypatch.undo()
-    monkeypatch.setenv("LVMCAL_STALE_AFTER_S", "0")
-    from service.settings import get_settings
-
-    get_settings.cache_clear()
-    assert jobs.backfill_version_reports() == 1
-    assert jobs.backfill_version_reports() == 0  # idempotent
-    r = client.get(f"/v1/networks/{network}/versions/1/report.json")
-    assert r.status_code == 200 and r.json()["report_type"] == "calibration_version"
-    assert r.json()["title"].startswith("Calibration version 1")
 
 
 def test_layout_planning_job_compares_layouts(client, network):
@@ -322,6 +301,7 @@ def test_a_crash_after_storing_reruns_without_a_second_version(client, network, 
         actions = list(db.execute(select(AuditEvent.action)).scalars())
     assert count == {"CalibrationVersion": 1, "JobResult": 1}
     assert actions.count("version.created") == 1 and actions.count("job.succeeded") == 1
+    assert render_report(job_id) == "ready"
     assert client.get(f"/v1/networks/{network}/versions/1/report.pdf").status_code == 200
 
 

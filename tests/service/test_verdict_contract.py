@@ -16,6 +16,7 @@ from sqlalchemy import select, text
 from service.db.engine import unit_of_work
 from service.db.models import Artifact, AuditEvent, CalibrationVersion
 from service.usecases.jobs import execute_job
+from service.usecases.reports import render_report
 from tests.service.test_registry_support import (
     NOMINAL_STATIONS,
     add_version,
@@ -42,7 +43,8 @@ def _run(client, body: dict) -> dict:
     r = client.post("/v1/sessions", json=body)
     assert r.status_code == 202, r.text
     job_id = r.json()["job"]["id"]
-    assert execute_job(job_id, "test-worker") in ("succeeded", "failed")
+    if execute_job(job_id, "test-worker") == "succeeded":
+        render_report(job_id)  # the documents, as the runner renders them next
     return client.get(f"/v1/jobs/{job_id}").json()
 
 

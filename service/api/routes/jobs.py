@@ -17,6 +17,7 @@ from service.dispatch import publish_job
 from service.security import Actor, current_actor
 from service.usecases import jobs as jobs_uc
 from service.usecases import sessions as sessions_uc
+from service.usecases.reports import report_state
 
 router = APIRouter(tags=["sessions and jobs"])
 _CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
@@ -80,7 +81,8 @@ def job_out(job: Job, created: CreatedVersion | None = None,
                   created_at=job.created_at, started_at=job.started_at,
                   finished_at=job.finished_at, duration_s=job.duration_s, error=job.error,
                   calibration_version_id=job.calibration_version_id, created_version=created,
-                  qa_verdict="fail" if job.status == "failed" else qa_verdict, links=links)
+                  qa_verdict="fail" if job.status == "failed" else qa_verdict,
+                  report=report_state(job), links=links)
 
 
 def jobs_out(db: Session, jobs: list[Job]) -> list[JobOut]:

@@ -1,6 +1,9 @@
 """QA report downloads of jobs and calibration versions.
 
-Reports are rendered in the worker. ``.../report`` negotiates on ``Accept``
+The JSON report (checks and verdict) is stored when the job succeeds; HTML and PDF (and the
+version's report) are rendered right after by a worker (``report: pending | ready |
+failed`` on the job and the version; 409 ``report_pending`` with Retry-After until then).
+``.../report`` negotiates on ``Accept``
 (application/json, text/html, application/pdf; JSON when anything goes);
 ``.../report.json|.html|.pdf`` name the format explicitly. A missing report is a 404 problem,
 a job that has not finished a 409 problem.
@@ -29,6 +32,7 @@ from service.api.problems import TYPE_BASE, problem
 from service.db.models import Artifact, CalibrationVersion, Job, JobResult, MeasurementSession
 from service.db.models import Network as NetworkRow
 from service.registry import export
+from service.settings import get_settings
 from service.usecases import jobs as jobs_uc
 
 router = APIRouter(tags=["reports"])
@@ -43,7 +47,9 @@ _RESPONSES = {
         "application/pdf": {"schema": {"type": "string", "format": "binary"}}}},
     404: {"description": "No such job / version, or its report was not rendered"},
     406: {"description": "None of the accepted media types is available"},
-    409: {"description": "The job has not finished (yet)"},
+    409: {"description": "The job has not finished (yet), or the HTML / PDF is still being "
+                         "rendered (report_pending, with Retry-After; the JSON report with "
+                         "the verdict is available as soon as the job succeeded)"},
     503: {"description": "The version's PDF could not be rendered with its current state "
                          "(the JSON and HTML reports are current)"},
 }
@@ -94,6 +100,20 @@ def _not_found(request: Request, detail: str) -> Response:
                    type_=TYPE_BASE + "report_not_found")
 
 
+def _not_ready(request: Request, job: Job, what: str) -> Response:
+    """409 with Retry-After: the document is being rendered (or its rendering failed and
+    will be retried); the JSON report with the verdict is available already."""
+    if job.report_status == "failed":
+        err = job.report_error or {}
+        return problem(409, "Report rendering failed", detail=f"{what} could not be rendered "
+                       f"yet ({err.get('message') or 'error'}); it is retried",
+                       instance=request.url.path, type_=TYPE_BASE + "report_failed",
+                       headers={"Retry-After": str(int(get_settings().stale_after_s) + 1)})
+    return problem(409, "Report not ready", detail=f"{what} is being rendered; the JSON "
+                   "report with the verdict is available now", instance=request.url.path,
+                   type_=TYPE_BASE + "report_pending", headers={"Retry-After": "1"})
+
+
 def _send(fmt: Fmt, content: bytes, stem: str, *, etag: str | None = None) -> Response:
     disposition = "attachment" if fmt == "pdf" else "inline"
     headers = {"Content-Disposition": f'{disposition}; filename="{stem}.{fmt}"',
@@ -123,14 +143,16 @@ def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> 
     if job.status != "succeeded":
         return problem(409, "Job has no report", detail=f"job is {job.status}",
                        instance=request.url.path, type_=TYPE_BASE + "not_finished")
-    if fmt == "json":
+    art = _artifact(db, f"report.{fmt}", job_id=job_id)
+    if fmt == "json" and art is None:  # the verdict, stored with the result; no figures yet
         res = db.execute(select(JobResult).options(undefer(JobResult.report))
                          .where(JobResult.job_id == job_id)).scalar_one_or_none()
         if res is None or res.report is None:
             return _not_found(request, f"job {job_id} has no QA report")
         body = json.dumps(res.report, ensure_ascii=False).encode()
         return _send("json", body, stem)
-    art = _artifact(db, f"report.{fmt}", job_id=job_id)
+    if art is None and job.report_status in ("pending", "rendering", "failed"):
+        return _not_ready(request, job, f"the {fmt.upper()} report of job {job_id}")
     if art is None:
         why = " (PDF rendering is disabled or failed; see the JSON report's 'rendering')" \
             if fmt == "pdf" else ""
@@ -179,6 +201,10 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
                        instance=request.url.path, type_=TYPE_BASE + "not_acceptable")
     stem = f"lvmcal-{network_id}-v{number}-report"
     art = _artifact(db, f"report.{fmt}", version_id=v.id)
+    if art is None and v.job_id:
+        job = db.get(Job, v.job_id)
+        if job is not None and job.report_status in ("pending", "rendering", "failed"):
+            return _not_ready(request, job, f"the {fmt.upper()} report of version {number}")
     if art is None:
         return _not_found(request, f"calibration version {number} of {network_id!r} has no "
                           f"{fmt.upper()} report (reports are rendered when the version is "

@@ -8,6 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from schemas.versions import (
@@ -25,11 +26,12 @@ from schemas.versions import (
     VersionSummary,
 )
 from service.api.deps import db_session
-from service.db.models import CalibrationVersion
+from service.db.models import Artifact, CalibrationVersion, Job
 from service.dispatch import request_report_refresh
 from service.registry import export, history, lifecycle
 from service.registry import versions as registry
 from service.security import Actor, current_actor
+from service.usecases.reports import report_state
 
 router = APIRouter(prefix="/networks/{network_id}", tags=["calibration versions"])
 
@@ -71,10 +73,22 @@ def summary_out(v: CalibrationVersion) -> VersionSummary:
         status_changed_at=v.status_changed_at, status_reason=v.status_reason, links=_links(v))
 
 
-def version_out(v: CalibrationVersion) -> VersionOut:
+def report_state_of(db: Session, v: CalibrationVersion) -> str | None:
+    """pending | ready | failed: the version's documents (rendered after its job); None
+    for a version without a job (no documents are rendered for it)."""
+    if db.execute(select(Artifact.id).where(Artifact.calibration_version_id == v.id)
+                  .limit(1)).first():
+        return "ready"
+    job = db.get(Job, v.job_id) if v.job_id else None
+    if job is None:
+        return None
+    return "failed" if report_state(job) == "failed" else "pending"
+
+
+def version_out(v: CalibrationVersion, report: str | None = None) -> VersionOut:
     """The full view of a version, without the covariance matrix itself."""
     return VersionOut(
-        **summary_out(v).model_dump(), parameters=v.parameters,
+        **summary_out(v).model_dump(), report=report, parameters=v.parameters,
         parameter_names=v.parameter_names, datum=v.datum, residual_stats=v.residual_stats,
         inputs=v.inputs, solver=v.solver, qa=v.qa,
         covariance=CovarianceInfo(shape=v.covariance_shape, dtype=v.covariance_dtype,
@@ -120,7 +134,10 @@ def list_versions(network_id: str, status: VersionStatus | None = None,
 def get_active(network_id: str, if_none_match: str | None = Header(None),
                db: Session = Depends(db_session)):
     v = registry.get_active(db, network_id)
-    return _conditional(v, if_none_match) or _json(version_out(v), registry.state_hash(v))
+    report = report_state_of(db, v)
+    # the ETag is the record's state hash: no 304 while the documents are still pending
+    return (report != "pending" and _conditional(v, if_none_match)) or _json(
+        version_out(v, report), registry.state_hash(v))
 
 
 @router.get("/versions/diff", response_model=DiffOut,
@@ -139,7 +156,10 @@ def diff(network_id: str, from_: int = Query(alias="from", ge=1), to: int = Quer
 def get_version(network_id: str, number: int, if_none_match: str | None = Header(None),
                 db: Session = Depends(db_session)):
     v = registry.get_version(db, network_id, number)
-    return _conditional(v, if_none_match) or _json(version_out(v), registry.state_hash(v))
+    report = report_state_of(db, v)
+    # the ETag is the record's state hash: no 304 while the documents are still pending
+    return (report != "pending" and _conditional(v, if_none_match)) or _json(
+        version_out(v, report), registry.state_hash(v))
 
 
 @router.get("/versions/{number}/covariance", response_model=CovarianceOut,

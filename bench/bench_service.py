@@ -12,7 +12,9 @@ subprocess on a free loopback port, with a fresh database, and measures:
   20 ms (p50 / p95 / p99), and upload -> report ready (the job's ``report.html`` answers
   200) separately;
 * **throughput**: ``--burst`` small self-calibrations uploaded at once; jobs per minute
-  from the first upload to the last job succeeded.
+  from the first upload to the last job succeeded;
+* **liveness during uploads**: ``GET /v1/health/live`` p50 / p99 while another client
+  uploads 3.5 MB sessions (goal p99 < 50 ms: the upload handler must not block the loop).
 
 Modes: ``embedded1`` / ``embedded2`` (SQLite, 1 or 2 database-polling runners),
 ``distributed`` (PostgreSQL at ``--pg`` in a fresh database ``lvmcal_bench``, Redis db 5,
@@ -208,6 +210,39 @@ def _wmps_setup(c: httpx.Client) -> list[bytes]:
             for _ in range(5)]
 
 
+def _liveness_during_uploads(c: httpx.Client, n_uploads: int = 6) -> dict:
+    """p50 / p99 of GET /v1/health/live (polled every 10 ms) while another client uploads
+    large sessions (a 4 x 40,000 self-calibration, about 3.5 MB of JSON) one after another."""
+    import threading
+
+    rng = np.random.default_rng(77)
+    st, home, tg = selfcal_truth(rng, m=40_000)
+    big = json.dumps(selfcal_upload("cell", relative_lengths(st, home, tg, 0.001, rng), 0.001,
+                                    nominal=st)).encode()
+    done = threading.Event()
+
+    def uploader() -> None:
+        with httpx.Client(base_url=str(c.base_url), timeout=120) as u:
+            for _ in range(n_uploads):
+                u.post("/v1/sessions", content=big,
+                       headers={"Content-Type": "application/json"})
+        done.set()
+
+    th = threading.Thread(target=uploader)
+    th.start()
+    lat: list[float] = []
+    t_end = time.perf_counter() + 120
+    while not done.is_set() and time.perf_counter() < t_end:
+        t = time.perf_counter()
+        c.get("/v1/health/live")
+        lat.append(time.perf_counter() - t)
+        time.sleep(0.01)
+    th.join(timeout=120)
+    return {"upload_bytes": len(big), "uploads": n_uploads, "probes": len(lat),
+            "p50_ms": 1e3 * _pct(lat, 50), "p99_ms": 1e3 * _pct(lat, 99),
+            "max_ms": 1e3 * max(lat, default=float("nan"))}
+
+
 def run_mode(mode: str, args) -> dict:
     srv = Server(mode, args.pg, args.redis)
     try:
@@ -221,6 +256,8 @@ def run_mode(mode: str, args) -> dict:
             out["wmps_measure"] = _latency(c, _wmps_setup(c))
             out["burst"] = _throughput(c, [_selfcal_body("cell", 10_000 + k)
                                            for k in range(args.burst)])
+            if not args.no_liveness:
+                out["liveness"] = _liveness_during_uploads(c)
             return out
     finally:
         srv.stop()
@@ -231,6 +268,8 @@ def main() -> int:
     ap.add_argument("--mode", default="embedded1,embedded2,distributed")
     ap.add_argument("--jobs", type=int, default=40)
     ap.add_argument("--burst", type=int, default=60)
+    ap.add_argument("--no-liveness", action="store_true",
+                    help="skip the liveness-during-large-uploads probe")
     ap.add_argument("--pg", default="postgresql+psycopg://postgres@127.0.0.1:5432")
     ap.add_argument("--redis", default="redis://127.0.0.1:6379/5")
     args = ap.parse_args()
@@ -240,15 +279,20 @@ def main() -> int:
     for mode in args.mode.split(","):
         r = run_mode(mode, args)
         s, w, b = r["selfcal"], r["wmps_measure"], r["burst"]
+        goals = s["p95_s"] < 1.0 and w["p95_s"] < 1.0 and not (s["failed"] or w["failed"])
+        if mode != "embedded1":
+            goals &= b["jobs_per_minute"] >= 300 and not b["unfinished"]
         print(f"{mode}: selfcal p50/p95/p99 {s['p50_s']:.3f}/{s['p95_s']:.3f}/"
               f"{s['p99_s']:.3f} s (report ready p50 {s['report_ready_p50_s']:.2f} s); "
               f"wMPS 200 pts p50/p95 {w['p50_s']:.3f}/{w['p95_s']:.3f} s; "
               f"burst of {b['n']}: {b['jobs_per_minute']:.0f} jobs/min "
               f"({b['failed']} failed, {b['unfinished']} unfinished)")
+        if "liveness" in r:
+            lv = r["liveness"]
+            print(f"  liveness during {lv['uploads']} uploads of {lv['upload_bytes'] / 1e6:.1f} "
+                  f"MB: p50 {lv['p50_ms']:.1f} ms, p99 {lv['p99_ms']:.1f} ms")
+            goals &= lv["p99_ms"] < 50
         print(json.dumps(r))
-        goals = s["p95_s"] < 1.0 and w["p95_s"] < 1.0 and not (s["failed"] or w["failed"])
-        if mode != "embedded1":
-            goals &= b["jobs_per_minute"] >= 300 and not b["unfinished"]
         ok &= goals
     print(f"targets: {'met' if ok else 'NOT met'}")
     return 0 if ok else 1

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from sqlalchemy import select
@@ -128,16 +131,24 @@ def jobs_out(db: Session, jobs: list[Job]) -> list[JobOut]:
 )
 async def upload_session(request: Request, response: Response,
                          idempotency_key: str | None = Header(None, max_length=200),
-                         db: Session = Depends(db_session),
                          actor: Actor = Depends(current_actor)):
+    # only the body is read on the event loop; parsing, validation, the database and the
+    # broker run in the thread pool, so a large upload never stalls other requests
     raw = await request.body()
-    header = request.headers.get("content-type", "").strip()
+    return await run_in_threadpool(_accept_upload, raw, request.headers.get("content-type", ""),
+                                   request.url.path, response, idempotency_key, actor)
+
+
+def _accept_upload(raw: bytes, header: str, path: str, response: Response,
+                   idempotency_key: str | None, actor: Actor):
+    """Validate and store an upload, commit, then publish its job (thread pool)."""
+    header = header.strip()
     ctype = header.split(";")[0].strip().lower()
     if ctype == "application/json":
         stored_type = ctype
     elif is_multipart(header):
         if len(header) > _CONTENT_TYPE_MAX:
-            return problem(422, "Invalid session", instance=request.url.path,
+            return problem(422, "Invalid session", instance=path,
                            detail=f"Content-Type longer than {_CONTENT_TYPE_MAX} characters",
                            type_=TYPE_BASE + "validation",
                            errors=[{"field": "Content-Type", "reason": "too_long",
@@ -146,7 +157,7 @@ async def upload_session(request: Request, response: Response,
     else:
         return problem(415, "Unsupported media type",
                        detail="send application/json, or multipart/form-data with a 'session' "
-                       "JSON part and CSV table parts", instance=request.url.path,
+                       "JSON part and CSV table parts", instance=path,
                        type_=TYPE_BASE + "media_type",
                        errors=[{"field": "Content-Type", "reason": "unsupported",
                                 "message": f"got {ctype or 'none'}"}])
@@ -154,18 +165,21 @@ async def upload_session(request: Request, response: Response,
         upload = sessions_uc.parse_upload(raw, stored_type)
     except (ValidationError, TableError) as exc:
         errs = exc.errors if isinstance(exc, TableError) else validation_errors(exc.errors())
-        return problem(422, "Invalid session", instance=request.url.path, errors=errs,
+        return problem(422, "Invalid session", instance=path, errors=errs,
                        detail="; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
                        type_=TYPE_BASE + "validation")
-    sess, job, created = sessions_uc.submit_session(db, upload, raw, stored_type, actor.name,
-                                                    idempotency_key)
-    db.commit()
+    with contextmanager(db_session)() as db:  # the request's unit of work (commit / rollback)
+        sess, job, created = sessions_uc.submit_session(db, upload, raw, stored_type,
+                                                        actor.name, idempotency_key)
+        db.commit()
+        accepted = SessionAccepted(session_id=sess.id, sha256=sess.sha256,
+                                   job=jobs_out(db, [job])[0])
     if created:
         publish_job(job.id)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     if not created:
         response.status_code = status.HTTP_200_OK
-    return SessionAccepted(session_id=sess.id, sha256=sess.sha256, job=jobs_out(db, [job])[0])
+    return accepted
 
 
 @router.get("/sessions/{session_id}", summary="A session's metadata")

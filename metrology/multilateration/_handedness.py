@@ -83,6 +83,34 @@ def nominal_z_covariance(points: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
     return Gf @ Gf.T
 
 
+def nominal_z_and_covariance(points: np.ndarray, sigmas: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`out_of_plane_coordinates`, :func:`nominal_z_covariance`) in one pass,
+    without forming the (K, N, 3) Jacobian (the self-calibration's hot path: ~20 µs).
+
+    With g_k the in-plane offset of point k over |u x v| and [a]_x the cross-product
+    matrix: dz_k/dB2 = v x g_k, dz_k/dB3 = g_k x u, dz_k/dB1 = -n - dB2 - dB3 and
+    dz_k/dP_k = n, so C = s1^2 G1 G1^T + s2^2 G2 G2^T + s3^2 G3 G3^T + diag(s_k^2)."""
+    P = np.asarray(points, float)
+    s2 = np.square(np.asarray(sigmas, float))
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = P[:3].tolist()
+    u0, u1, u2 = b0 - a0, b1 - a1, b2 - a2
+    v0, v1, v2 = c0 - a0, c1 - a1, c2 - a2
+    w0, w1, w2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
+    wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    nrm = np.array([w0 / wn, w1 / wn, w2 / wn])
+    r = P[3:] - P[0]
+    z = r @ nrm
+    g = (r - np.outer(z, nrm)) / wn
+    # v x g_k = [v]_x g_k and g_k x u = -[u]_x g_k, row-wise as products with [.]_x^T
+    d2 = g @ np.array([[0.0, v2, -v1], [-v2, 0.0, v0], [v1, -v0, 0.0]])
+    d3 = g @ np.array([[0.0, -u2, u1], [u2, 0.0, -u0], [-u1, u0, 0.0]])
+    d1 = -nrm - d2 - d3
+    cov = s2[0] * (d1 @ d1.T) + s2[1] * (d2 @ d2.T) + s2[2] * (d3 @ d3.T)
+    cov.flat[::cov.shape[0] + 1] += s2[3:]
+    return z, cov
+
+
 def handedness_evidence(z_nominal: np.ndarray, z_solution: np.ndarray, cov: np.ndarray
                         ) -> tuple[float, np.ndarray]:
     """(evidence in sigma units, per-source contributions (K,)) that the solution's
@@ -90,6 +118,11 @@ def handedness_evidence(z_nominal: np.ndarray, z_solution: np.ndarray, cov: np.n
     docstring); 0 when the solution has no out-of-plane extent."""
     if cov.shape[0] == 1:
         a = z_solution / cov[0, 0]
+    elif cov.shape[0] == 2:  # station 4 and the home point: the common case, closed form
+        (c00, c01), (c10, c11) = cov.tolist()
+        z0, z1 = z_solution.tolist()
+        det = c00 * c11 - c01 * c10
+        a = np.array([(c11 * z0 - c01 * z1) / det, (c00 * z1 - c10 * z0) / det])
     else:
         a = np.linalg.solve(cov, z_solution)
     norm2 = float(z_solution @ a)
@@ -122,10 +155,7 @@ def decide(nominal_points: np.ndarray | None, labels: list[str], sigmas: np.ndar
     contrib = None
     zn = None
     if nominal_points is not None and sigmas is not None:
-        G = out_of_plane_jacobian(nominal_points)
-        zn = out_of_plane_coordinates(nominal_points)
-        Gf = (G * np.asarray(sigmas, float)[None, :, None]).reshape(G.shape[0], -1)
-        cov = Gf @ Gf.T
+        zn, cov = nominal_z_and_covariance(nominal_points, sigmas)
         evidence, contrib = handedness_evidence(zn, zs, cov)
     if option_sign is not None:
         want = 1 if option_sign > 0 else -1

@@ -22,6 +22,7 @@ import pytest
 from metrology.errors import ConvergenceError
 from metrology.multilateration import SelfCalOptions, self_calibrate
 from metrology.multilateration._handedness import (
+    nominal_z_and_covariance,
     out_of_plane_coordinates,
     out_of_plane_jacobian,
 )
@@ -128,6 +129,12 @@ def test_out_of_plane_jacobian_matches_finite_differences():
             assert np.allclose(G[:, i, c], fd, atol=1e-6), (i, c)
     # the z's are the 321 frame's (same sign convention as the solver's frame)
     assert np.allclose(out_of_plane_coordinates(P), in321(P, P)[3:, 2])
+    # the solver's one-pass covariance of the z's is the Jacobian's G diag(s^2) G^T
+    s = rng.uniform(10, 200, 6)
+    Gf = (G * s[None, :, None]).reshape(3, -1)
+    z, C = nominal_z_and_covariance(P, s)
+    assert np.allclose(z, out_of_plane_coordinates(P))
+    assert np.allclose(C, Gf @ Gf.T, rtol=1e-12, atol=1e-9)
 
 
 # ----------------------------------------------------------------- the scenarios

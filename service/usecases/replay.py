@@ -18,9 +18,10 @@ from sqlalchemy.orm import undefer
 
 from service.db.engine import unit_of_work
 from service.db.models import CalibrationVersion, MeasurementSession
+from service.kinds.registry import get_kind
 from service.registry.arrays import pack
 from service.registry.versions import load_covariance
-from service.usecases.compute import load_context, runners
+from service.usecases.compute import load_context
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,7 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
                        .where(CalibrationVersion.id == version_id)).scalar_one()
         stored_cov = load_covariance(v)
         stored = dict(zip(v.parameter_names, _parameter_vector(v.parameters), strict=False))
-        stored_bytes = (json.dumps(v.parameters, sort_keys=True), v.covariance_sha256,
-                        v.variance_factor, v.dof)
+        stored_bytes = (v.parameters, v.covariance_sha256, v.variance_factor, v.dof)
         intact = True
         for ref in v.inputs:
             sess = db.execute(select(MeasurementSession).options(undefer(MeasurementSession.raw))
@@ -64,7 +64,7 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
                             max_parameter_difference=None, max_covariance_difference=None,
                             message="an input session no longer matches its SHA-256")
     ctx = load_context(job_id)
-    outcome = runners()[ctx.kind](ctx)
+    outcome = get_kind(ctx.kind).run(ctx)
     new = outcome.calibration
     fresh = dict(zip(new.parameter_names, _parameter_vector(new.parameters), strict=False))
     dp = max(abs(fresh[k] - stored[k]) for k in stored) if stored else 0.0
@@ -73,8 +73,10 @@ def replay_version(version_id: str, *, tol_parameter: float = 1e-7,
     ok = dp <= tol_parameter and dc <= tol_covariance
     # same input, same output bytes: the seed derives from the session's SHA-256, so a
     # replay on the same software recomputes the stored parameters and covariance exactly
-    # (JSON floats round-trip; the covariance is compared by the SHA-256 of its bytes)
-    fresh_bytes = (json.dumps(json.loads(json.dumps(new.parameters)), sort_keys=True),
+    # (the covariance compared by the SHA-256 of its bytes; the parameters as the stored
+    # JSON values, float by float: JSON floats round-trip, and PostgreSQL's jsonb keeps no
+    # negative zero, which compares equal to 0.0 here as it should)
+    fresh_bytes = (json.loads(json.dumps(new.parameters)),
                    pack(np.asarray(new.covariance, float))[3], new.variance_factor, new.dof)
     same = fresh_bytes == stored_bytes
     verdict_ok = _verdict_reproduced(ctx, outcome, verdict_then, qa_then)

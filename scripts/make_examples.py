@@ -26,8 +26,8 @@ sys.path.insert(0, str(ROOT))
 from pydantic import TypeAdapter  # noqa: E402
 
 from schemas.sessions import SessionUpload  # noqa: E402
+from service.kinds.base import JobContext, Outcome  # noqa: E402
 from service.reports import render_job_report, render_version_report  # noqa: E402
-from service.usecases.compute import JobContext, Outcome  # noqa: E402
 
 AUDIT = {"available": False, "reason": "example rendered outside the service (no database)"}
 NETWORK_ML = {"id": "cell-7", "name": "Wing assembly cell 7", "kind": "multilateration",
@@ -72,7 +72,7 @@ def selfcal(rng: np.random.Generator) -> tuple[JobContext, Outcome, dict]:
         random_targets,
         simulate_lengths,
     )
-    from service.usecases.runners.multilateration import run_selfcal
+    from service.kinds.multilateration_selfcal import run_selfcal
 
     S, H = paper_layout()
     T = random_targets(20, rng)
@@ -111,7 +111,7 @@ def version_dict(ctx: JobContext, outcome: Outcome, number: int, status: str = "
 def measure(rng: np.random.Generator, calib_version: dict, n_points: int = 400
             ) -> tuple[JobContext, Outcome]:
     from metrology.multilateration.simulate import exact_lengths
-    from service.usecases.runners.multilateration import run_measure
+    from service.kinds.multilateration_measure import run_measure
 
     p = calib_version["parameters"]
     S, H = np.array(p["stations"]), np.array(p["home"])
@@ -140,7 +140,7 @@ def measure(rng: np.random.Generator, calib_version: dict, n_points: int = 400
 def plan(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
     """The paper's nominal layout planned beside two alternatives (B4 shallower / deeper)."""
     from metrology.multilateration.simulate import paper_layout, random_targets
-    from service.usecases.runners.multilateration import run_plan
+    from service.kinds.multilateration_plan import run_plan
 
     S, _ = paper_layout()
     T = random_targets(20, rng)
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def wmps_orientation(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
     """4 transmitters, 12 control points + 20 free receivers, one blunder (the job runner)."""
-    from service.usecases.runners.wmps import run_orientation
+    from service.kinds.wmps_orientation import run_orientation
     from tests.support.wmps_sessions import orientation_upload
 
     sc, upload = orientation_upload(NETWORK_WM["id"], rng=rng, blunder=(3, 1, 0, 2e-4))
@@ -236,7 +236,7 @@ _WMPS: dict[str, Any] = {}
 def wmps_measurement(rng: np.random.Generator) -> tuple[JobContext, Outcome]:
     """60 points in 3 regions, 3 reference receivers (40 scans each), dynamic weights; 5
     points double as reference points measured by a laser tracker (u = 0.01 mm)."""
-    from service.usecases.runners.wmps import run_measure
+    from service.kinds.wmps_measure import run_measure
     from tests.support.wmps_sessions import measure_upload
 
     if "calibration" not in _WMPS:

@@ -1,9 +1,12 @@
 """Which figures a report shows, per job kind and for calibration versions.
 
-:func:`job_figures` and :func:`version_figures` pick the plots that fit the data of a job
-result / version and draw them with :mod:`service.reports.plots` (imported lazily: checks
-stay usable without matplotlib). A figure that fails to draw is left out and the report's
-notes say so. :mod:`service.reports.render` assembles the HTML / PDF around them.
+:func:`job_figures` draws the figures a job kind picks (each kind's ``figures`` in
+:mod:`service.kinds`) plus the reference-point figure; :func:`version_figures` those of a
+calibration version. The building blocks the kinds share live here (:func:`_fig`, the
+network figures of self-calibration and plan, wMPS angle residuals, ...); plots are drawn
+with :mod:`service.reports.plots` (imported lazily: checks stay usable without matplotlib).
+A figure that fails to draw is left out and the report's notes say so.
+:mod:`service.reports.render` assembles the HTML / PDF around them.
 """
 
 from __future__ import annotations
@@ -116,112 +119,98 @@ def _common_param_figs(names: list[str], sig: np.ndarray | None, cov: np.ndarray
 
 def job_figures(kind: str, result: Mapping[str, Any], report: Mapping[str, Any],
                 context: Mapping[str, Any]) -> tuple[list[Figure], list[str]]:
-    """All figures of a job report and notes (subsampling, failures)."""
-    from service.reports import plots as P
+    """All figures of a job report and notes (subsampling, failures): the kind's own
+    (:attr:`service.kinds.base.JobKind.figures`), then the reference-point figure."""
+    from service.kinds.registry import find_kind
 
     notes: list[str] = []
     tol = report["tolerances"]
     figs: list[Figure | None] = []
     result = C.normalise(kind, result)
-    names = list(result.get("parameter_names") or [])
-    if kind in ("multilateration.selfcal", "multilateration.plan"):
-        st = C.arr(result.get("stations"), 2)
-        tg = C.arr(result.get("targets"), 2)
-        pd = C.arr(result.get("pdop", result.get("target_pdop")), 1)
-        home = C.arr(result.get("home"), 1)
-        ids = list(result.get("station_ids") or [f"B{i + 1}" for i in range(len(st or []))])
-        if st is not None:
-            figs.append(_fig("layout", "Layout: stations and targets",
-                             "Stations (triangles), home point (star) and targets coloured by "
-                             "their PDOP; datum frame, mm.",
-                             lambda: P.plot_layout(st, ids, tg, pd, home=home,
-                                                   title="Layout"), notes))
-        if kind == "multilateration.selfcal":
-            v, w = C.arr(result.get("residuals"), 2), C.arr(result.get("standardised_residuals"),
-                                                            2)
-            crit = C.num(result.get("critical_value"))
-            if v is not None:
-                rej = _rejected_mask(result, v.shape)
-                figs.append(_fig("residuals", "Residuals per station",
-                                 "Left: residuals v = observed − computed (µm); right: Baarda's "
-                                 "standardised residuals w with the critical value; × = "
-                                 "rejected by data snooping.",
-                                 lambda: P.plot_residuals(v, w, ids, critical=crit,
-                                                          rejected=rej), notes))
-            if w is not None:
-                figs.append(_fig("histogram", "Distribution of standardised residuals",
-                                 "Histogram of w with the standard normal density it should "
-                                 "follow; dashed: critical value.",
-                                 lambda: P.plot_histogram(w.ravel(), critical=crit), notes))
-        sig = C.sigmas_from(result)
-        cov = C.arr(result.get("covariance"), 2)
-        figs += _common_param_figs(names, sig, cov, tol, result.get("monte_carlo"), notes)
-        if st is not None:
-            pm = result.get("pdop_map") or {}
-            if pm.get("x") and pm.get("y") and pm.get("z"):
-                lo = np.array([min(pm["x"]), min(pm["y"]), min(pm["z"])], float)
-                hi = np.array([max(pm["x"]), max(pm["y"]), max(pm["z"])], float)
-            else:
-                lo, hi = _box(tg, st)
-            zone = result.get("zone") or {}
-            zt = C.num(zone.get("threshold")) or C.num(context.get("pdop_threshold"))
-            centre = _best_point(st, lo, hi)
-            figs.append(_fig("pdop_map", "PDOP map",
-                             "PDOP in two slices through the working volume, crossing at its "
-                             f"lowest-PDOP point ({', '.join(f'{c:.0f}' for c in centre)}) mm"
-                             + (f"; white contour: optimal measuring zone PDOP ≤ {zt:g}"
-                                if zt else "")
-                             + f"; dashed red: tolerance PDOP ≤ {tol['max_pdop']:g}.",
-                             lambda: P.plot_pdop_map(st, lo, hi, zone_threshold=zt,
-                                                     tolerance=tol["max_pdop"], centre=centre,
-                                                     points=tg), notes))
-        if pd is not None:
-            figs.append(_fig("geometry", "PDOP at the targets",
-                             "PDOP of each target (dimensionless); red above the tolerance.",
-                             lambda: P.plot_geometry(pd, limit=tol["max_pdop"],
-                                                     point_label="target",
-                                                     title="PDOP at the targets"), notes))
-        if kind == "multilateration.plan" and result.get("comparison"):
-            figs.append(_layout_comparison_fig(result, notes))
-        if result.get("convergence"):
-            figs.append(_fig("convergence", "Convergence",
-                             "Levenberg–Marquardt cost and step size per iteration.",
-                             lambda: P.plot_convergence(result["convergence"]), notes))
-    elif kind == "multilateration.measure":
-        figs += _measure_figs(result, context, tol, notes)
-    elif kind == "wmps.orientation":
-        figs += _wmps_orientation_figs(result, tol, notes)
-    elif kind == "wmps.measure":
-        figs += _wmps_measure_figs(result, context, tol, notes)
+    job_kind = find_kind(kind)
+    if job_kind is not None:
+        figs += job_kind.figures(result, tol, context, notes)
     figs += _reference_fig(result, tol, notes)
     return [f for f in figs if f is not None], notes
 
 
-def _layout_comparison_fig(result: Mapping[str, Any], notes: list[str]) -> Figure | None:
-    """The plan's layouts side by side (the layouts that can be self-calibrated)."""
+# ------------------------------------------- figures the multilateration network kinds share
+def network_station_ids(result: Mapping[str, Any]) -> list[str]:
+    """Station ids of a self-calibration / plan result (B1, B2, ... if it names none)."""
+    st = C.arr(result.get("stations"), 2)
+    return list(result.get("station_ids") or [f"B{i + 1}" for i in range(len(st or []))])
+
+
+def network_layout_figs(result: Mapping[str, Any], notes: list[str]) -> list[Figure | None]:
+    """The layout of a self-calibration / plan: stations, home point, targets by PDOP."""
     from service.reports import plots as P
 
-    plans = {result.get("layout_name", "planned"): result}
-    plans.update({a.get("name"): a for a in result.get("alternatives") or []})
-    rows = [r for r in result["comparison"].get("rows") or [] if r.get("status", "ok") == "ok"]
-    if not rows:
-        return None
-    names = [r["name"] for r in rows]
-    pn = [list(plans.get(n, {}).get("parameter_names") or []) for n in names]
-    same = all(p == pn[0] and p for p in pn)
-    sig = np.array([C.sigmas_from(plans[n]) for n in names], float) if same else None
+    st = C.arr(result.get("stations"), 2)
+    tg = C.arr(result.get("targets"), 2)
+    pd = C.arr(result.get("pdop", result.get("target_pdop")), 1)
+    home = C.arr(result.get("home"), 1)
+    ids = network_station_ids(result)
+    if st is None:
+        return []
+    return [_fig("layout", "Layout: stations and targets",
+                 "Stations (triangles), home point (star) and targets coloured by "
+                 "their PDOP; datum frame, mm.",
+                 lambda: P.plot_layout(st, ids, tg, pd, home=home,
+                                       title="Layout"), notes)]
 
-    def col(key: str, scale: float = 1.0) -> np.ndarray:
-        return scale * _column(rows, key)
 
-    return _fig("layout_comparison", "Layouts side by side",
-                "Left: predicted σ of every system parameter per layout (µm, datum frame of "
-                "each layout); right: the targets' predicted 3-D σ (bar RMS, tick max, µm) "
-                "and the share of the working volume in the optimal zone.",
-                lambda: P.plot_layout_comparison(names, pn[0] if same else None, sig,
-                                                 col("target_sigma_rms"),
-                                                 col("target_sigma_max"),
-                                                 col("zone_fraction", 100.0)), notes)
+def network_volume_figs(result: Mapping[str, Any], tol: Mapping[str, Any],
+                        context: Mapping[str, Any], notes: list[str]) -> list[Figure | None]:
+    """Parameter uncertainty and correlations, the PDOP map of the working volume and the
+    PDOP at the targets of a self-calibration / plan."""
+    from service.reports import plots as P
+
+    figs: list[Figure | None] = []
+    names = list(result.get("parameter_names") or [])
+    st = C.arr(result.get("stations"), 2)
+    tg = C.arr(result.get("targets"), 2)
+    pd = C.arr(result.get("pdop", result.get("target_pdop")), 1)
+    sig = C.sigmas_from(result)
+    cov = C.arr(result.get("covariance"), 2)
+    figs += _common_param_figs(names, sig, cov, tol, result.get("monte_carlo"), notes)
+    if st is not None:
+        pm = result.get("pdop_map") or {}
+        if pm.get("x") and pm.get("y") and pm.get("z"):
+            lo = np.array([min(pm["x"]), min(pm["y"]), min(pm["z"])], float)
+            hi = np.array([max(pm["x"]), max(pm["y"]), max(pm["z"])], float)
+        else:
+            lo, hi = _box(tg, st)
+        zone = result.get("zone") or {}
+        zt = C.num(zone.get("threshold")) or C.num(context.get("pdop_threshold"))
+        centre = _best_point(st, lo, hi)
+        figs.append(_fig("pdop_map", "PDOP map",
+                         "PDOP in two slices through the working volume, crossing at its "
+                         f"lowest-PDOP point ({', '.join(f'{c:.0f}' for c in centre)}) mm"
+                         + (f"; white contour: optimal measuring zone PDOP ≤ {zt:g}"
+                            if zt else "")
+                         + f"; dashed red: tolerance PDOP ≤ {tol['max_pdop']:g}.",
+                         lambda: P.plot_pdop_map(st, lo, hi, zone_threshold=zt,
+                                                 tolerance=tol["max_pdop"], centre=centre,
+                                                 points=tg), notes))
+    if pd is not None:
+        figs.append(_fig("geometry", "PDOP at the targets",
+                         "PDOP of each target (dimensionless); red above the tolerance.",
+                         lambda: P.plot_geometry(pd, limit=tol["max_pdop"],
+                                                 point_label="target",
+                                                 title="PDOP at the targets"), notes))
+    return figs
+
+
+def network_convergence_figs(result: Mapping[str, Any], notes: list[str]
+                             ) -> list[Figure | None]:
+    """Levenberg–Marquardt cost and step per iteration, if the result records them."""
+    from service.reports import plots as P
+
+    if not result.get("convergence"):
+        return []
+    return [_fig("convergence", "Convergence",
+                 "Levenberg–Marquardt cost and step size per iteration.",
+                 lambda: P.plot_convergence(result["convergence"]), notes)]
 
 
 def _reference_fig(result: Mapping[str, Any], tol: Mapping[str, Any], notes: list[str]
@@ -241,96 +230,6 @@ def _reference_fig(result: Mapping[str, Any], tol: Mapping[str, Any], notes: lis
                  "above the tolerance.",
                  lambda: P.plot_reference(ids, col("error_norm"), col("expanded_uncertainty"),
                                           col("en"), limit=tol["max_en"]), notes)]
-
-
-def _measure_figs(result: Mapping[str, Any], context: Mapping[str, Any],
-                  tol: Mapping[str, Any], notes: list[str]) -> list[Figure | None]:
-    from service.reports import plots as P
-
-    figs: list[Figure | None] = []
-    st = C.arr(context.get("stations"), 2)
-    ids = list(result.get("station_ids") or context.get("station_ids") or [])
-    pts = C.arr(result.get("points"), 2)
-    pd = C.arr(result.get("pdop"), 1)
-    k = 0 if pts is None else pts.shape[0]
-    sel = P.subsample(k)
-    refs = result.get("reference_checks") or []
-    ref_pts = (pts[[r["index"] for r in refs if isinstance(r.get("index"), int)
-                    and r["index"] < k]] if refs and pts is not None else None)
-    ref_ids = [r.get("id") or f"#{r.get('index')}" for r in refs]
-    if len(sel) < k:
-        notes.append(f"scatter plots show {len(sel)} of {k} points (evenly spaced by row); "
-                     "histograms and checks use all points")
-    if st is not None:
-        home = C.arr((context.get("calibration") or {}).get("parameters", {}).get("home"), 1)
-        figs.append(_fig("layout", "Layout: stations and measured points",
-                         "Stations of the calibration version used (triangles) and the measured "
-                         "points coloured by PDOP; reference points as squares; mm.",
-                         lambda: P.plot_layout(st, ids, pts[sel] if pts is not None else None,
-                                               pd[sel] if pd is not None else None, home=home,
-                                               refs=ref_pts, ref_ids=ref_ids,
-                                               point_label="points"), notes,
-                         shown=len(sel), total=k))
-        lo, hi = _box(pts, st)
-        figs.append(_fig("pdop_map", "PDOP map",
-                         "PDOP in two slices through the centre of the measured points; "
-                         f"dashed red: tolerance PDOP ≤ {tol['max_pdop']:g}.",
-                         lambda: P.plot_pdop_map(st, lo, hi, zone_threshold=None,
-                                                 tolerance=tol["max_pdop"],
-                                                 points=pts[sel] if pts is not None else None),
-                         notes, shown=len(sel), total=k))
-    if pd is not None:
-        ok = np.asarray(result.get("ok") or np.isfinite(pd), bool)
-        figs.append(_fig("geometry", "PDOP over the measured points",
-                         "PDOP of every solved point (dimensionless); dashed: tolerance.",
-                         lambda: P.plot_geometry(pd[ok], limit=tol["max_pdop"],
-                                                 title="PDOP over the measured points"), notes))
-    return figs
-
-
-def _wmps_orientation_figs(result: Mapping[str, Any], tol: Mapping[str, Any],
-                           notes: list[str]) -> list[Figure | None]:
-    from service.reports import plots as P
-
-    figs: list[Figure | None] = []
-    cal = result.get("calibration") or result
-    trs = cal.get("transmitters") or []
-    ids = list(cal.get("transmitter_ids") or [f"T{i + 1}" for i in range(len(trs))])
-    cen = _centres(trs)
-    rec = C.arr(result.get("receiver_positions", result.get("points")), 2)
-    geom = C.arr(result.get("geometry"), 1)
-    if cen is not None:
-        k = 0 if rec is None else rec.shape[0]
-        sel = P.subsample(k)
-        figs.append(_fig("layout", "Layout: transmitters and receivers",
-                         "Transmitter head centres (triangles) and receiver positions"
-                         + (" coloured by the geometry figure" if geom is not None else "")
-                         + "; global frame, mm.",
-                         lambda: P.plot_layout(cen, ids, rec[sel] if rec is not None else None,
-                                               geom[sel] if geom is not None and geom.size == k
-                                               else None, station_label="transmitter",
-                                               point_label="receivers",
-                                               value_label="geometry figure"), notes,
-                         shown=len(sel) if k else None, total=k or None))
-    figs += _angle_residual_figs(result, ids, notes)
-    names = list(cal.get("parameter_names") or result.get("parameter_names") or [])
-    cov = C.arr(cal.get("covariance", result.get("covariance")), 2)
-    sig = C.sigmas_from({"covariance": cov, "parameter_sigmas": result.get("parameter_sigmas")})
-    figs += _common_param_figs(names, sig, cov, tol, result.get("monte_carlo"), notes,
-                               select=lambda n: ".T_" in n, what="transmitter translation")
-    if result.get("convergence"):
-        figs.append(_fig("convergence", "Convergence", "Bundle adjustment cost and step size "
-                         "per iteration.", lambda: P.plot_convergence(result["convergence"]),
-                         notes))
-    if geom is not None:
-        figs.append(_fig("geometry", "Geometry figure at the receivers",
-                         "PDOP analogue of each receiver (dimensionless); dashed: tolerance.",
-                         lambda: P.plot_geometry(geom, limit=tol["max_pdop"],
-                                                 label="geometry figure",
-                                                 point_label="receiver",
-                                                 title="Geometry figure at the receivers"),
-                         notes))
-    return figs
 
 
 def _angle_residual_figs(result: Mapping[str, Any], tids: Sequence[str], notes: list[str]
@@ -363,63 +262,6 @@ def _angle_residual_figs(result: Mapping[str, Any], tids: Sequence[str], notes: 
     return figs
 
 
-def _wmps_measure_figs(result: Mapping[str, Any], context: Mapping[str, Any],
-                       tol: Mapping[str, Any], notes: list[str]) -> list[Figure | None]:
-    from service.reports import plots as P
-
-    figs: list[Figure | None] = []
-    tids = list(result.get("transmitter_ids") or [])
-    trs = context.get("transmitters") or ((context.get("calibration") or {})
-                                          .get("parameters") or {}).get("transmitters") or []
-    cen = _centres(trs)
-    pts = C.arr(result.get("positions"), 2)
-    geom = C.arr(result.get("geometry"), 1)
-    k = 0 if pts is None else pts.shape[0]
-    sel = P.subsample(k)
-    if len(sel) < k:
-        notes.append(f"scatter plots show {len(sel)} of {k} points (evenly spaced by row); "
-                     "histograms and checks use all points")
-    refs = result.get("references") or {}
-    rpos = C.arr(refs.get("positions"), 2)
-    rids = list(refs.get("ids") or [])
-    if cen is not None:
-        figs.append(_fig("layout", "Layout: transmitters, references and points",
-                         "Transmitter head centres (triangles), reference receivers (squares) "
-                         "and measured points coloured by the geometry figure; mm.",
-                         lambda: P.plot_layout(cen, tids, pts[sel] if pts is not None else None,
-                                               geom[sel] if geom is not None else None,
-                                               station_label="transmitter",
-                                               point_label="points", refs=rpos, ref_ids=rids,
-                                               value_label="geometry figure"), notes,
-                         shown=len(sel), total=k))
-    figs += _angle_residual_figs(result, tids, notes)
-    if geom is not None:
-        ok = np.isfinite(geom)
-        figs.append(_fig("geometry", "Geometry figure over the measured points",
-                         "PDOP analogue sqrt(tr((GᵀG)⁻¹)) of the used plane normals, per "
-                         "solved point; dashed: tolerance.",
-                         lambda: P.plot_geometry(geom[ok], limit=tol["max_pdop"],
-                                                 label="geometry figure",
-                                                 title="Geometry figure over the points"),
-                         notes))
-    sig = C.arr(refs.get("sigma"), 3)
-    if sig is not None:
-        r, t, _ = sig.shape
-        lab = [f"{tids[i] if i < len(tids) else i + 1}/{p}" for i in range(t) for p in (0, 1)]
-        counts = _region_counts(pts, rpos, result.get("status"))
-        figs.append(_fig("weights", "Dynamic weights per region",
-                         "Scan-angle scatter σθ of each reference receiver per transmitter "
-                         f"plane (µrad); a point measured in a region gets w = 1/σθ² "
-                         f"(rule: {result.get('weight_rule') or 'none'}). Points per region "
-                         "by nearest reference.",
-                         lambda: P.plot_weights(rids or [f"R{i + 1}" for i in range(r)], lab,
-                                                sig.reshape(r, 2 * t), counts), notes))
-    elif result.get("weight_rule"):
-        notes.append("the result carries no per-reference sigmas: weights-per-region figure "
-                     "omitted")
-    return figs
-
-
 def _region_counts(pts: np.ndarray | None, rpos: np.ndarray | None, status: Any
                    ) -> list[int] | None:
     if pts is None or rpos is None:
@@ -438,8 +280,10 @@ def version_figures(version: Mapping[str, Any], history: Sequence[Mapping[str, A
     notes: list[str] = []
     figs: list[Figure | None] = []
     tol = report["tolerances"]
+    from service.kinds.registry import family_of
+
     ids, pos, _sg = C.version_stations(version)
-    wm = str(version.get("kind", "")).startswith("wmps")
+    wm = family_of(str(version.get("kind", ""))) == "wmps"
     p = version.get("parameters") or {}
     if pos is not None:
         home = C.arr(p.get("home"), 1)

@@ -1,8 +1,9 @@
 """Assemble a report: checks (JSON) -> figures (SVG) -> HTML (jinja2) -> PDF (WeasyPrint).
 
 The checks come from :mod:`service.reports.checks`, the choice of figures per job kind from
-:mod:`service.reports.figures`; this module adds provenance, validates the report, renders
-the HTML template and the PDF, and returns the artifacts.
+the kind (:mod:`service.kinds`, via :func:`service.reports.figures.job_figures`); this
+module adds provenance, validates the report, renders the HTML template and the PDF, and
+returns the artifacts.
 
 Runs in the worker. :func:`render_job_report` is called by
 ``service.usecases.compute.compute_job``; :func:`render_version_report` by the worker when a
@@ -72,8 +73,13 @@ def _env():
 def render_html(report: Mapping[str, Any], figures: Sequence[Figure]) -> str:
     """Self-contained HTML (inline CSS and SVG) of a validated report dict."""
     css = (TEMPLATES / "report.css").read_text()
+    from service.kinds.registry import find_kind
+
     figs = [{"info": info, "svg": svg} for info, svg in figures]
-    return _env().get_template("report.html").render(r=report, figures=figs, css=css)
+    kind = find_kind(report.get("kind")) if report.get("report_type") == "job" else None
+    return _env().get_template("report.html").render(
+        r=report, figures=figs, css=css,
+        creates_version=kind is not None and kind.creates_version)
 
 
 STATE_OPEN, STATE_CLOSE = "<!--lvmcal:state-->", "<!--/lvmcal:state-->"

@@ -7,13 +7,21 @@ The jobs table is the queue's source of truth, whichever runner delivers the job
   (status='queued' OR (status='running' AND heartbeat_at < now - stale_after))``; only the
   worker whose update hit the row runs the job. A worker killed mid-job stops its heartbeat,
   so after ``stale_after_s`` the job is claimable again.
-* store: the result, the calibration version and the audit events commit in one
-  transaction that first re-checks ownership (same worker, same attempt, still running).
-  A worker that lost the job (it was presumed dead and re-claimed) cannot store twice.
+* run: :func:`service.usecases.compute.compute_job` (the kind's runner and the JSON QA
+  report, no writes) while a :class:`Heartbeat` keeps the claim alive.
+* store and finish: :func:`store_outcome` (result, artifacts, calibration version) and
+  :func:`mark_succeeded` commit with the audit events in one transaction that first
+  re-checks ownership (same worker, same attempt, still running). A worker that lost the
+  job (it was presumed dead and re-claimed) cannot store twice.
+* fail: :func:`_fail` / :func:`_finish_failed` (engine errors, time limit, last attempt);
+  a crash with attempts left requeues the job.
+
+The functions follow that order, top to bottom.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
@@ -26,9 +34,17 @@ from sqlalchemy.orm import Session
 from metrology.errors import MetrologyError
 from service.audit import append_event
 from service.db.engine import unit_of_work
-from service.db.models import Job, JobResult, utcnow
+from service.db.models import (
+    Artifact,
+    CalibrationVersion,
+    Job,
+    JobResult,
+    MeasurementSession,
+    utcnow,
+)
+from service.registry.versions import create_version, qa_of_report
 from service.settings import get_settings
-from service.usecases.compute import compute_job, mark_succeeded, store_outcome
+from service.usecases.compute import Outcome, compute_job
 from service.usecases.errors import NotFound
 
 log = logging.getLogger(__name__)
@@ -88,15 +104,6 @@ def claim_job(job_id: str, worker: str) -> Claim | None:
                      subject_id=job.id, network_id=job.network_id,
                      details={"attempt": job.attempts, "kind": job.kind})
         return Claim(job_id, worker, job.attempts)
-
-
-def _finish_failed(db: Session, job: Job, error: dict, worker: str) -> None:
-    now = utcnow()
-    job.status, job.error, job.finished_at = "failed", error, now
-    if job.started_at:
-        job.duration_s = (now - job.started_at).total_seconds()
-    append_event(db, actor=f"worker:{worker}", action="job.failed", subject_type="job",
-                 subject_id=job.id, network_id=job.network_id, details=error)
 
 
 class Heartbeat:
@@ -180,6 +187,79 @@ def execute_job(job_id: str, worker: str,
             return "failed"
 
 
+def store_outcome(db: Session, claim: Claim, outcome: Outcome) -> str | None:
+    """Write the result, its artifacts and the calibration version (with their audit events).
+
+    The job stays ``running``: :func:`mark_succeeded` finishes it once the version's report
+    is stored too. The job report's verdict goes into the summary (``qa_verdict``) and, with
+    its checks and tolerances, onto the new version: one verdict per computation.
+    Idempotent per job: if an earlier attempt of this job stored its outcome and then died,
+    nothing is written again and that attempt's version is returned.
+    Returns the id of the job's calibration version, if it has one.
+    """
+    job = db.get(Job, claim.job_id)
+    existing = db.execute(select(CalibrationVersion.id).where(
+        CalibrationVersion.job_id == job.id)).scalar_one_or_none()
+    if db.execute(select(JobResult.id).where(JobResult.job_id == job.id)).first():
+        return existing
+    sess = db.get(MeasurementSession, job.session_id)
+    version = None
+    qa = qa_of_report(outcome.report)
+    outcome.summary["qa_verdict"] = qa["verdict"]["status"] if qa else None
+    if outcome.calibration is not None:
+        version = create_version(db, network_id=job.network_id, job_id=job.id,
+                                 calib=outcome.calibration,
+                                 inputs=[{"session_id": sess.id, "sha256": sess.sha256}],
+                                 actor=job.created_by, qa=qa)
+        outcome.summary["calibration_version"] = {"id": version.id, "number": version.number,
+                                                  "qa_verdict": version.qa_verdict}
+        if outcome.report is not None:  # the JSON job report names the version it created
+            outcome.report.setdefault("provenance", {})["created_version"] = {
+                "id": version.id, "number": version.number}
+    db.add(JobResult(job_id=job.id, summary=outcome.summary, payload=outcome.result,
+                     report=outcome.report))
+    for name, media_type, content in outcome.artifacts:
+        db.add(Artifact(job_id=job.id, name=name, media_type=media_type, content=content,
+                        sha256=hashlib.sha256(content).hexdigest()))
+    return version.id if version is not None else None
+
+def mark_succeeded(db: Session, claim: Claim) -> None:
+    """Finish a job whose outcome is stored: status, timings and the job.succeeded event;
+    its documents become a pending rendering (``report_status``)."""
+    job = db.get(Job, claim.job_id)
+    summary = db.execute(select(JobResult.summary).where(JobResult.job_id == job.id)
+                         ).scalar_one()
+    now = utcnow()
+    job.status, job.finished_at, job.error = "succeeded", now, None
+    job.report_status, job.report_attempts, job.report_claimed_at = "pending", 0, None
+    job.duration_s = (now - job.started_at).total_seconds()
+    append_event(db, actor=f"worker:{claim.worker}", action="job.succeeded", subject_type="job",
+                 subject_id=job.id, network_id=job.network_id,
+                 details={"attempt": claim.attempt, "summary": _small(summary)})
+
+def _still_owned(db: Session, claim: Claim) -> bool:
+    row = db.execute(select(Job).where(_owned(claim)).with_for_update()).scalar_one_or_none()
+    return row is not None
+
+def _fail(claim: Claim, error: dict) -> str:
+    with unit_of_work() as db:
+        if not _still_owned(db, claim):
+            return "lost"
+        _finish_failed(db, db.get(Job, claim.job_id), error, claim.worker)
+    return "failed"
+
+def _finish_failed(db: Session, job: Job, error: dict, worker: str) -> None:
+    now = utcnow()
+    job.status, job.error, job.finished_at = "failed", error, now
+    if job.started_at:
+        job.duration_s = (now - job.started_at).total_seconds()
+    append_event(db, actor=f"worker:{worker}", action="job.failed", subject_type="job",
+                 subject_id=job.id, network_id=job.network_id, details=error)
+
+def _small(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if isinstance(v, int | float | str | bool | None)}
+
+
 def versions_needing_reports(limit: int = 5) -> list[str]:
     """Versions older than ``stale_after_s`` whose report was never stored, and versions
     whose stored report predates their life-cycle state (approved, activated ... since)."""
@@ -210,19 +290,6 @@ def _store_version_report(version_id: str) -> int:
     except Exception:
         log.exception("could not render the report of calibration version %s", version_id)
         return 0
-
-
-def _still_owned(db: Session, claim: Claim) -> bool:
-    row = db.execute(select(Job).where(_owned(claim)).with_for_update()).scalar_one_or_none()
-    return row is not None
-
-
-def _fail(claim: Claim, error: dict) -> str:
-    with unit_of_work() as db:
-        if not _still_owned(db, claim):
-            return "lost"
-        _finish_failed(db, db.get(Job, claim.job_id), error, claim.worker)
-    return "failed"
 
 
 def get_job(db: Session, job_id: str) -> Job:

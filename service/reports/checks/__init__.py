@@ -14,10 +14,12 @@ Modules, by concern:
 * :mod:`.adjustment` — checks of a least-squares adjustment (global test, residuals, ...).
 * :mod:`.measurements` — checks shared by point measurements of either system.
 * :mod:`.tables` — station / parameter / transmitter tables.
-* :mod:`.multilateration` — self-calibration, measurement and planning checks.
-* :mod:`.wmps` — wMPS orientation and measurement checks.
-* :mod:`.jobs` — :func:`build_job_report` (dispatch by job kind, result normalisation).
+* :mod:`.jobs` — :func:`build_job_report` (dispatch through the table of job kinds,
+  result normalisation).
 * :mod:`.versions` — :func:`build_version_report` (calibration versions, drift).
+
+The checks of each job kind (self-calibration, measurement, planning, wMPS orientation,
+measurement, import) live with the kind in :mod:`service.kinds`, built from these blocks.
 
 This package re-exports the names other code imports from ``service.reports.checks``.
 """
@@ -30,7 +32,6 @@ from service.reports.checks.adjustment import (
 )
 from service.reports.checks.common import (
     CHECK_ORDER,
-    KIND_TITLES,
     MAX_TABLE_ROWS,
     TITLES,
     arr,
@@ -46,15 +47,13 @@ from service.reports.checks.common import (
     station_index,
 )
 from service.reports.checks.geometry import pdop_values
-from service.reports.checks.jobs import KINDS, build_job_report, iter_figures, normalise
+from service.reports.checks.jobs import build_job_report, iter_figures, normalise
 from service.reports.checks.measurements import status_labels
 from service.reports.checks.tables import transmitter_centre_cov
 from service.reports.checks.versions import build_version_report, version_stations
 
 __all__ = [
     "CHECK_ORDER",
-    "KINDS",
-    "KIND_TITLES",
     "MAX_TABLE_ROWS",
     "TITLES",
     "arr",

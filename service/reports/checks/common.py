@@ -6,8 +6,8 @@
 * :func:`arr`, :func:`num`, :func:`jsonable`, :func:`fmt`: tolerant conversion of stored
   (nested-list, possibly missing) values and their display form.
 * :func:`sigmas_from`, :func:`correlation`, :func:`station_index`: reading parameter vectors.
-* Report-wide constants: :data:`CHECK_ORDER`, :data:`TITLES`, :data:`KIND_TITLES`,
-  :data:`MAX_TABLE_ROWS`.
+* Report-wide constants: :data:`CHECK_ORDER`, :data:`TITLES`, :data:`MAX_TABLE_ROWS`
+  (the titles of job kinds are the kinds' own: :mod:`service.kinds`).
 """
 
 from __future__ import annotations
@@ -40,14 +40,6 @@ TITLES = {
     "reference_points": "Errors at reference points (E_n)",
     "drift": "Drift since the previous version",
 }
-
-KIND_TITLES = {"multilateration.selfcal": "Multilateration self-calibration",
-               "multilateration.measure": "Multilateration measurement",
-               "multilateration.plan": "Multilateration layout plan",
-               "wmps.orientation": "wMPS orientation calibration",
-               "wmps.measure": "wMPS measurement",
-               "wmps.import": "wMPS import of known transmitter poses"}
-
 
 def arr(x: Any, dims: int | None = None) -> np.ndarray | None:
     """Nested lists (None = missing) -> float array with NaN; None stays None."""

@@ -1,4 +1,5 @@
-"""Geometry figures: PDOP of points seen from stations, and the geometry check over them."""
+"""Geometry figures: PDOP of points seen from stations, the geometry check over them, and
+the PDOP a result carries or implies (:func:`pdop_of`, :func:`pdop_of_points`)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from service.reports.checks.common import compare, not_applicable
+from service.reports.checks.common import arr, compare, not_applicable
 
 
 def pdop_values(points: np.ndarray, stations: np.ndarray) -> np.ndarray:
@@ -49,4 +50,27 @@ def geometry_check(values: np.ndarray | None, limit: float, *, what: str, missin
     return compare("geometry", mx if math.isfinite(mx) else None, limit, what=f"largest {what}",
                    details=details, plots=plots, title=title,
                    missing_reason=f"{n_inf} point(s) have singular geometry (infinite {what})")
+
+
+def pdop_of(result: Mapping[str, Any], points_key: str) -> np.ndarray | None:
+    """The result's PDOP, else computed at its ``points_key`` from its stations."""
+    p = arr(result.get("pdop"), 1)
+    if p is not None:
+        return p
+    st, pts = arr(result.get("stations"), 2), arr(result.get(points_key), 2)
+    if st is None or pts is None:
+        return None
+    return pdop_values(pts, st)
+
+
+def pdop_of_points(result: Mapping[str, Any], ctx: Mapping[str, Any]) -> np.ndarray | None:
+    """The result's PDOP, else computed at its points from the stations of ``ctx``."""
+    p = arr(result.get("pdop"), 1)
+    if p is not None:
+        return p
+    st = arr(ctx.get("stations"), 2)
+    pts = arr(result.get("points"), 2)
+    if st is None or pts is None:
+        return None
+    return pdop_values(pts, st)
 

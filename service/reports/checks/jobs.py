@@ -1,7 +1,8 @@
 """The JSON report of a finished job: normalise the engine result, run the kind's checks.
 
-:data:`KINDS` maps each job kind to its checks (:mod:`.multilateration`, :mod:`.wmps`);
-:func:`normalise` maps the engines' result layouts onto the keys checks and figures read.
+The checks of each job kind live with the kind (:mod:`service.kinds`, looked up in
+:data:`service.kinds.registry.KINDS`); :func:`normalise` maps the engines' result layouts
+onto the keys checks and figures read.
 """
 
 from __future__ import annotations
@@ -11,10 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from service.reports.checks import multilateration, wmps
 from service.reports.checks.common import (
     CHECK_ORDER,
-    KIND_TITLES,
     arr,
     check,
     jsonable,
@@ -23,13 +22,6 @@ from service.reports.checks.common import (
     verdict,
 )
 
-KINDS = {"multilateration.selfcal": multilateration.selfcal_checks,
-         "multilateration.measure": multilateration.measurement_checks,
-         "multilateration.plan": multilateration.plan_checks,
-         "wmps.orientation": wmps.orientation_checks,
-         "wmps.measure": wmps.measurement_checks,
-         "wmps.import": wmps.import_checks}
-
 
 def normalise(kind: str, result: Mapping[str, Any]) -> dict[str, Any]:
     """A shallow copy of an engine result with the keys the checks and plots read.
@@ -37,11 +29,12 @@ def normalise(kind: str, result: Mapping[str, Any]) -> dict[str, Any]:
     Engines differ in layout (e.g. the wMPS orientation result nests residuals and data
     snooping); this maps each known layout onto: residuals, standardised_residuals, rejected,
     alpha, critical_value, max_standardised_residual, convergence [{iteration, cost,
-    step_norm}], parameter_names, covariance, pdop.
+    step_norm}], parameter_names, covariance, pdop; then the kind's own
+    :attr:`~service.kinds.base.JobKind.normalise`, if it has one.
     """
+    from service.kinds.registry import find_kind
+
     r = dict(result)
-    if kind == "multilateration.plan" and "pdop" not in r and "target_pdop" in r:
-        r["pdop"] = r["target_pdop"]
     res = r.get("residuals")
     if isinstance(res, dict):  # wMPS orientation: {"angle", "angle_w", "control", ...}
         r["residuals"] = res.get("angle")
@@ -68,6 +61,9 @@ def normalise(kind: str, result: Mapping[str, Any]) -> dict[str, Any]:
         r.setdefault("covariance", cal.get("covariance"))
         r.setdefault("transmitter_ids", cal.get("transmitter_ids"))
         r.setdefault("transmitters", cal.get("transmitters"))
+    job_kind = find_kind(kind)
+    if job_kind is not None and job_kind.normalise is not None:
+        r = job_kind.normalise(r)
     return r
 
 
@@ -79,14 +75,17 @@ def build_job_report(kind: str, result: Mapping[str, Any],
     ``context`` may carry ``calibration`` (the version used: status, number,
     parameter_names, covariance) and ``stations`` (n, 3) mm for measurements.
     """
+    from service.kinds.registry import find_kind, kind_title
+
     tol, notes = resolve_tolerances(tolerances)
-    fn = KINDS.get(kind)
-    if fn is None:
+    job_kind = find_kind(kind)
+    if job_kind is None:
         checks = [not_applicable(c, f"no QA rules for job kind {kind!r}") for c in CHECK_ORDER]
         tables, summary, more = [], {}, []
     else:
-        checks, tables, summary, more = fn(normalise(kind, result), tol, context or {})
-    return {"report_type": "job", "kind": kind, "title": KIND_TITLES.get(kind, kind),
+        checks, tables, summary, more = job_kind.checks(normalise(kind, result), tol,
+                                                        context or {})
+    return {"report_type": "job", "kind": kind, "title": kind_title(kind),
             "verdict": verdict(checks), "checks": checks, "summary": jsonable(summary),
             "tables": jsonable(tables), "tolerances": tol, "notes": notes + list(more)}
 
@@ -119,7 +118,9 @@ def build_failed_job_report(kind: str, error: Mapping[str, Any] | None,
                           "attempts": attempts}, title="Computation")
     checks = [comp] + [not_applicable(c, "not evaluated: the job failed before its result "
                                          "could be checked") for c in CHECK_ORDER]
-    title = f"{KIND_TITLES.get(kind, kind)} – job failed"
+    from service.kinds.registry import kind_title
+
+    title = f"{kind_title(kind)} – job failed"
     return {"report_type": "job", "kind": kind, "title": title, "verdict": verdict(checks),
             "checks": checks, "summary": jsonable({"status": "failed", "reason": reason,
                                                    "field": err.get("field"),

@@ -34,7 +34,6 @@ from service.reports.checks.adjustment import (
     w_check,
 )
 from service.reports.checks.common import (
-    KIND_TITLES,
     arr,
     compare,
     fmt,
@@ -163,6 +162,8 @@ def drift_check(version: Mapping[str, Any], history: Sequence[Mapping[str, Any]]
 def _recomputed_checks(version: Mapping[str, Any], tol: Mapping[str, Any], see: str,
                        kind: str, names: list[str], sig: np.ndarray | None) -> list[dict]:
     """Checks re-evaluated from a version's stored figures (versions without their QA)."""
+    from service.kinds.registry import family_of
+
     rs = version.get("residual_stats") or {}
     checks = [not_applicable("convergence",
                              f"a version is stored from a finished adjustment; {see}")]
@@ -179,7 +180,7 @@ def _recomputed_checks(version: Mapping[str, Any], tol: Mapping[str, Any], see: 
                                if "n_rejected" in rs else None}, tol,
                               n_obs=rs.get("n_observations")))
     checks[-1]["plots"] = []
-    wm = kind.startswith("wmps")
+    wm = family_of(kind) == "wmps"
     sel = ((lambda n: ".T_" in n) if wm else (lambda n: (station_index(n) or (0, 0))[0] > 0))
     checks.append(parameter_sigma_check(names, sig, tol["max_parameter_sigma"], selector=sel,
                                          label="transmitter translation" if wm
@@ -232,6 +233,8 @@ def build_version_report(version: Mapping[str, Any],
     and tolerances are those; ``tolerances`` (the network's now) only fill tolerance keys
     the recorded QA lacks.
     """
+    from service.kinds.registry import family_of, kind_title
+
     tol, notes = resolve_tolerances(tolerances)
     kind = version.get("kind") or "unknown"
     job = version.get("job_id")
@@ -239,7 +242,7 @@ def build_version_report(version: Mapping[str, Any],
     cov = arr(version.get("covariance"), 2)
     names = list(version.get("parameter_names") or [])
     sig = None if cov is None else np.sqrt(np.clip(np.diag(cov), 0, None))
-    wm = kind.startswith("wmps")
+    wm = family_of(kind) == "wmps"
     qa = version.get("qa") or {}
     if qa.get("checks"):
         tol = {**tol, **(qa.get("tolerances") or {})}
@@ -292,7 +295,7 @@ def build_version_report(version: Mapping[str, Any],
                "content_sha256": version.get("content_sha256"),
                "n_versions_in_history": len(history or [])}
     return {"report_type": "calibration_version", "kind": kind,
-            "title": f"Calibration version {version.get('number')} ({KIND_TITLES.get(kind, kind)})",
+            "title": f"Calibration version {version.get('number')} ({kind_title(kind)})",
             "verdict": verdict(checks), "checks": checks, "summary": jsonable(summary),
             "tables": jsonable(tables), "tolerances": tol, "notes": notes,
             "lifecycle": jsonable(version_state(version))}

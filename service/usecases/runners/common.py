@@ -1,4 +1,5 @@
-"""Helpers shared by the job runners: wire lists -> arrays in mm / rad, reference checks."""
+"""Helpers shared by the job runners (:mod:`service.kinds`): wire lists -> arrays in mm / rad,
+reference checks, the units of results, field names of engine errors."""
 
 from __future__ import annotations
 
@@ -10,6 +11,9 @@ from metrology.adjustment.coverage import (
     coverage_factors,
     effective_dof,
 )
+
+#: Units of every stored job result (lengths mm, angles rad).
+UNITS = {"length": "mm", "angle": "rad"}
 
 
 def readings(rows, scale: float = 1.0) -> np.ndarray:

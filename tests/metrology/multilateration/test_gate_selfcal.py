@@ -283,7 +283,7 @@ def test_wrong_minima_never_returned_as_success():
     Measured: 0 / 60; 50 / 60 reach the truth and pass, 10 are flagged fail
     (handedness_undecided: z4 = +200 without the home point), none raised."""
     wrong = ok = raised = 0
-    N = 60
+    N = 200
     for s in range(N):
         rng = np.random.default_rng(20_000 + s)
         B, H = paper_stations(200.0 if s % 2 == 0 else 500.0)

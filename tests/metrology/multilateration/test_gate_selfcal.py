@@ -277,10 +277,10 @@ def test_near_planar_layouts_mirrored_results_never_pass():
 
 def test_wrong_minima_never_returned_as_success():
     """Truth z4 = +200 / +500 (B4 on the targets' side, where wrong minima are common),
-    nominal +-200 mm off, home point +-200 mm or estimated: 60 sessions. A result returned
+    nominal +-200 mm off, home point +-200 mm or estimated: 200 sessions. A result returned
     without a 'fail' flag whose stations are off by more than 10 of its own sigmas: 0 %
     (they came back as the lowest-cost wrong minimum, station errors 200-770 mm, before).
-    Measured: 0 / 60; 50 / 60 reach the truth and pass, 10 are flagged fail
+    Measured: 0 / 200; 168 / 200 reach the truth and pass, the others are flagged fail
     (handedness_undecided: z4 = +200 without the home point), none raised."""
     wrong = ok = raised = 0
     N = 200

@@ -2,7 +2,7 @@
 
     lvmcal serve            migrate, then API + embedded worker(s) on one machine
     lvmcal api              API only (distributed: behind a load balancer)
-    lvmcal worker           embedded job runner (polls the database)
+    lvmcal worker           embedded runner (polls the database; --role jobs|reports|all)
     lvmcal migrate          alembic upgrade head
     lvmcal audit-verify     verify the audit hash chain, print its head
     lvmcal replay NETWORK   recompute every calibration version from its stored session
@@ -53,12 +53,18 @@ def _serve(args) -> int:
     if not args.no_worker:
         from service.settings import get_settings
 
-        cmd = [sys.executable, "-m", "service.cli", "worker"]
+        cmd = [sys.executable, "-m", "service.cli", "worker", "--role", "jobs"]
         if get_settings().distributed:
             cmd = [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
                    "--loglevel", "INFO", "--concurrency", "1"]
         workers = [subprocess.Popen(cmd, preexec_fn=_die_with_parent)
                    for _ in range(args.workers)]
+        if not get_settings().distributed:
+            # embedded: one more runner renders the documents (HTML / PDF), so a job never
+            # waits behind a report; Celery workers interleave both kinds of task
+            workers.append(subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "worker", "--role", "reports"],
+                preexec_fn=_die_with_parent))
     try:
         return _api(args)
     finally:
@@ -79,10 +85,10 @@ def _api(args) -> int:
     return 0
 
 
-def _worker(_args) -> int:
+def _worker(args) -> int:
     from workers.embedded import EmbeddedRunner
 
-    EmbeddedRunner().run_forever()
+    EmbeddedRunner(role=args.role).run_forever()
     return 0
 
 
@@ -189,7 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "serve":
             sp.add_argument("--workers", type=int, default=1)
             sp.add_argument("--no-worker", action="store_true")
-    sub.add_parser("worker")
+    sp = sub.add_parser("worker", help="embedded runner (polls the database)")
+    sp.add_argument("--role", choices=("all", "jobs", "reports"), default="all",
+                    help="jobs only, documents (HTML / PDF reports) only, or both (jobs "
+                    "first; default); lvmcal serve starts N job runners and one for reports")
     sub.add_parser("migrate")
     sp = sub.add_parser("audit-verify")
     sp.add_argument("--versions", action="store_true",

@@ -46,9 +46,18 @@ def time_limit(seconds: float):
         signal.signal(signal.SIGALRM, old)
 
 
+ROLES = ("all", "jobs", "reports")
+
+
 class EmbeddedRunner:
-    def __init__(self, name: str | None = None):
+    """``role``: "jobs" runs jobs only, "reports" renders documents only (so a job never
+    waits behind a PDF), "all" does both, jobs first (a standalone runner)."""
+
+    def __init__(self, name: str | None = None, role: str = "all"):
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {role!r}")
         self.name = name or f"embedded:{socket.gethostname()}:{os.getpid()}"
+        self.role = role
         self.stopping = False
 
     def _on_term(self, _sig, _frame) -> None:
@@ -80,15 +89,19 @@ class EmbeddedRunner:
         from service.reports.pdf import warm_up
 
         url = make_url(get_settings().sqlalchemy_url).render_as_string(hide_password=True)
-        log.info("embedded runner %s polling %s", self.name, url)
-        warm_up()  # one-off rendering costs paid before the first job (bench/README.md)
+        log.info("embedded runner %s (%s) polling %s", self.name, self.role, url)
+        if self.role != "jobs":
+            warm_up()  # one-off rendering costs paid before the first report (bench/README.md)
         while not self.stopping:
             try:
                 # jobs first; documents (HTML / PDF) when no job waits; then version
                 # reports to bring up to their versions' state
-                if (not self.run_once() and not render_due_reports()
-                        and not backfill_version_reports()):
-                    time.sleep(idle)
+                if self.role != "reports" and self.run_once():
+                    continue
+                if self.role != "jobs" and (render_due_reports()
+                                            or backfill_version_reports()):
+                    continue
+                time.sleep(idle)
             except Exception:
                 log.exception("runner pass failed; retrying")
                 time.sleep(1.0)

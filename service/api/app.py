@@ -47,6 +47,9 @@ def create_app(*, reconciler: bool | None = None) -> FastAPI:
         yield
         if rec:
             rec.stop()
+        from service.api import parsing
+
+        parsing.shutdown()
 
     app = FastAPI(title="lvmcal", version=metrology.__version__, description=DESCRIPTION,
                   lifespan=lifespan)

@@ -7,14 +7,14 @@ from contextlib import contextmanager
 from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
-from schemas.csv_tables import TableError, is_multipart
+from schemas.csv_tables import is_multipart
 from schemas.jobs import CreatedVersion, JobOut, JobResultOut, SessionAccepted
+from service.api import parsing
 from service.api.deps import db_session
-from service.api.problems import TYPE_BASE, problem, validation_errors
+from service.api.problems import TYPE_BASE, problem
 from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSession
 from service.dispatch import publish_job
 from service.security import Actor, current_actor
@@ -161,10 +161,8 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
                        type_=TYPE_BASE + "media_type",
                        errors=[{"field": "Content-Type", "reason": "unsupported",
                                 "message": f"got {ctype or 'none'}"}])
-    try:
-        upload = sessions_uc.parse_upload(raw, stored_type)
-    except (ValidationError, TableError) as exc:
-        errs = exc.errors if isinstance(exc, TableError) else validation_errors(exc.errors())
+    upload, errs = parsing.validate_any(raw, stored_type)  # large bodies: parser process
+    if errs is not None:
         return problem(422, "Invalid session", instance=path, errors=errs,
                        detail="; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
                        type_=TYPE_BASE + "validation")

@@ -53,18 +53,20 @@ def _serve(args) -> int:
     if not args.no_worker:
         from service.settings import get_settings
 
-        cmd = [sys.executable, "-m", "service.cli", "worker", "--role", "jobs"]
+        # N job runners and one more for the documents (HTML / PDF), so a job never waits
+        # behind a report
         if get_settings().distributed:
-            cmd = [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
-                   "--loglevel", "INFO", "--concurrency", "1"]
+            celery = [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
+                      "--loglevel", "INFO", "--concurrency", "1", "-Q"]
+            jobs_cmds = [[*celery, "lvmcal", "-n", f"jobs{i + 1}.{os.getpid()}@%h"]
+                         for i in range(args.workers)]
+            reports_cmd = [*celery, "lvmcal.reports", "-n", f"reports.{os.getpid()}@%h"]
+        else:
+            runner = [sys.executable, "-m", "service.cli", "worker", "--role"]
+            jobs_cmds = [[*runner, "jobs"]] * args.workers
+            reports_cmd = [*runner, "reports"]
         workers = [subprocess.Popen(cmd, preexec_fn=_die_with_parent)
-                   for _ in range(args.workers)]
-        if not get_settings().distributed:
-            # embedded: one more runner renders the documents (HTML / PDF), so a job never
-            # waits behind a report; Celery workers interleave both kinds of task
-            workers.append(subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "worker", "--role", "reports"],
-                preexec_fn=_die_with_parent))
+                   for cmd in [*jobs_cmds, reports_cmd]]
     try:
         return _api(args)
     finally:

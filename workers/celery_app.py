@@ -16,8 +16,15 @@ from functools import lru_cache
 
 from celery import Celery
 from celery.signals import worker_process_init
+from kombu import Queue
 
 from service.settings import get_settings
+
+#: job messages; ``lvmcal.render_report`` / backfill messages go to REPORTS_QUEUE. A worker
+#: started without ``-Q`` consumes both, jobs first; ``lvmcal serve`` starts N job workers
+#: (``-Q lvmcal``) and one report worker (``-Q lvmcal.reports``), like the embedded mode.
+JOBS_QUEUE = "lvmcal"
+REPORTS_QUEUE = "lvmcal.reports"
 
 
 def make_celery() -> Celery:
@@ -32,9 +39,15 @@ def make_celery() -> Celery:
         result_backend=None,
         task_time_limit=s.job_time_limit_s + 30,
         task_soft_time_limit=s.job_time_limit_s,
-        broker_transport_options={"visibility_timeout": int(2 * s.job_time_limit_s + 300)},
+        # jobs before documents: a worker that listens to both queues takes a job first
+        # (kombu's "priority" order polls the queues in the order given)
+        broker_transport_options={"visibility_timeout": int(2 * s.job_time_limit_s + 300),
+                                  "queue_order_strategy": "priority"},
         broker_connection_retry_on_startup=True,
-        task_default_queue="lvmcal",
+        task_default_queue=JOBS_QUEUE,
+        task_queues=(Queue(JOBS_QUEUE), Queue(REPORTS_QUEUE)),
+        task_routes={"lvmcal.render_report": {"queue": REPORTS_QUEUE},
+                     "lvmcal.backfill_version_reports": {"queue": REPORTS_QUEUE}},
         worker_hijack_root_logger=False,
         task_serializer="json",
         accept_content=["json"],

@@ -55,9 +55,11 @@ services:
       retries: 10
 
   worker:
+    # both queues, jobs first (lvmcal, then lvmcal.reports: the HTML / PDF documents);
+    # a deployment may split them into job workers (-Q lvmcal) and report workers
     <<: *app
     command: ["celery", "-A", "workers.celery_app", "worker", "--loglevel", "INFO",
-              "--concurrency", "2", "-Q", "lvmcal"]
+              "--concurrency", "2", "-Q", "lvmcal,lvmcal.reports"]
     depends_on:
       migrate: {condition: service_completed_successfully}
       redis: {condition: service_healthy}

@@ -47,3 +47,15 @@ def test_app_services_use_the_same_commands_and_settings_as_the_tests():
 def test_dockerfile_installs_the_lock_file():
     text = (ROOT / "Dockerfile").read_text()
     assert "requirements.lock" in text and "FROM python:3.11" in text
+
+
+def test_compose_workers_consume_every_queue_the_tasks_are_sent_to():
+    from workers.celery_app import JOBS_QUEUE, REPORTS_QUEUE, get_celery
+
+    routes = get_celery().conf.task_routes
+    sent_to = {JOBS_QUEUE} | {r["queue"] for r in routes.values()}
+    assert sent_to == {JOBS_QUEUE, REPORTS_QUEUE}
+    worker = _command("worker")
+    consumed = set(worker[worker.index("-Q") + 1].split(",")) if "-Q" in worker else sent_to
+    assert sent_to <= consumed
+

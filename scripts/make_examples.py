@@ -27,7 +27,9 @@ from pydantic import TypeAdapter  # noqa: E402
 
 from schemas.sessions import SessionUpload  # noqa: E402
 from service.kinds.base import JobContext, Outcome  # noqa: E402
+from service.registry.versions import qa_of_report  # noqa: E402
 from service.reports import render_job_report, render_version_report  # noqa: E402
+from service.reports.render import build_job_qa  # noqa: E402
 
 AUDIT = {"available": False, "reason": "example rendered outside the service (no database)"}
 NETWORK_ML = {"id": "cell-7", "name": "Wing assembly cell 7", "kind": "multilateration",
@@ -96,7 +98,10 @@ def version_dict(ctx: JobContext, outcome: Outcome, number: int, status: str = "
                  ) -> dict:
     """The fields a stored calibration version has (as the registry writes them)."""
     c = outcome.calibration
+    # one verdict per computation: the version carries its job's QA (as store_outcome does)
+    qa = qa_of_report(build_job_qa(ctx, outcome.result, audit=AUDIT))
     return {"id": f"ver-{number:04d}", "network_id": ctx.network["id"], "number": number,
+            "qa": qa, "qa_verdict": qa["verdict"]["status"],
             "status": status, "kind": c.kind, "job_id": ctx.job_id,
             "parameters": c.parameters, "parameter_names": c.parameter_names,
             "covariance": np.asarray(c.covariance), "datum": c.datum,

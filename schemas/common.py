@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 PositiveFinite = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -64,7 +63,9 @@ class SessionMeta(Strict):
 
     network_id: Identifier
     units: Units = Units()
-    measured_at: datetime
+    measured_at: AwareDatetime = Field(
+        description="When the session was measured, ISO 8601 with its UTC offset (e.g. "
+        "2026-12-01T08:00:00Z or +01:00); a time without an offset is refused, not guessed.")
     operator: str = Field(min_length=1, max_length=200)
     instruments: list[Instrument] = Field(default_factory=list, max_length=1000)
     reference_artefacts: list[ReferenceArtefact] = Field(default_factory=list, max_length=1000)

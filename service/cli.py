@@ -127,8 +127,19 @@ def _submit(args) -> int:
     headers = {"Content-Type": "application/json"}
     if token := os.environ.get("LVMCAL_TOKEN"):
         headers["Authorization"] = f"Bearer {token}"
-    with httpx.Client(base_url=args.url, headers=headers, timeout=60) as client:
-        return submit(client, Path(args.file).read_bytes(), timeout=args.timeout)
+    try:
+        body = Path(args.file).read_bytes()
+    except OSError as exc:
+        print(f"lvmcal submit: cannot read {args.file}: {exc.strerror}", file=sys.stderr)
+        return 2
+    try:
+        with httpx.Client(base_url=args.url, headers=headers, timeout=60) as client:
+            return submit(client, body, timeout=args.timeout)
+    except httpx.HTTPError as exc:
+        print(f"lvmcal submit: cannot reach the service at {args.url} ({exc.__class__.__name__}:"
+              f" {exc}); is it running (scripts/serve)? the port is set with --url",
+              file=sys.stderr)
+        return 2
 
 
 def submit(client, body: bytes, *, timeout: float = 300, pause=time.sleep,
@@ -207,10 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also re-hash every calibration version's content and covariance")
     sp = sub.add_parser("replay", help="recompute every calibration version of a network")
     sp.add_argument("network")
-    sp = sub.add_parser("submit")
-    sp.add_argument("file")
-    sp.add_argument("--url", default="http://127.0.0.1:8000")
-    sp.add_argument("--timeout", type=float, default=300)
+    sp = sub.add_parser("submit", help="upload a session, wait for its job, print the "
+                        "summary and the QA verdict (exit 1 on a failed job or FAIL, 2 when "
+                        "the service cannot be reached)")
+    sp.add_argument("file", help="the session (JSON)")
+    sp.add_argument("--url", default="http://127.0.0.1:8000",
+                    help="base URL of the service (default %(default)s; scripts/serve "
+                    "--port changes the port); LVMCAL_TOKEN is sent as a bearer token")
+    sp.add_argument("--timeout", type=float, default=300,
+                    help="seconds to wait for the job to finish (default %(default)s)")
     return p
 
 

@@ -68,6 +68,7 @@ _DELETE = object()
     ("data.stations.0.nominal", [1.0, 2.0], "data.stations[0].nominal[2]", "missing"),
     ("network_id", "no-such-cell", "network_id", "unknown_network"),
     ("kind", "multilateration.nonsense", "kind", "union_tag_invalid"),
+    ("measured_at", "2026-12-01T08:00:00", "measured_at", "timezone_aware"),  # no offset
 ])
 def test_invalid_uploads_name_the_field(client, network, path, value, field, reason):
     before = _counts()

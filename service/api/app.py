@@ -5,6 +5,7 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, FastAPI
+from fastapi.routing import APIRoute
 
 import metrology
 from schemas.sessions import SessionUpload
@@ -35,6 +36,21 @@ def _extra_routers() -> list[APIRouter]:
     return out
 
 
+#: operationIds a generated client names its methods by: the handler's name, made explicit
+#: where the name alone would be ambiguous in a client
+OPERATION_IDS = {"live": "liveness", "ready": "readiness", "diff": "diff_versions",
+                 "drift": "get_drift", "verify": "verify_audit_chain",
+                 "get_events": "list_audit_events", "approve": "approve_version",
+                 "reject": "reject_version", "retire": "retire_version",
+                 "activate": "activate_version", "get_record": "get_version_record",
+                 "get_active": "get_active_version", "get_covariance": "get_version_covariance"}
+
+
+def operation_id(route: APIRoute) -> str:
+    """Stable, readable operationIds (not FastAPI's generated ``name_path_method``)."""
+    return OPERATION_IDS.get(route.name, route.name)
+
+
 def create_app(*, reconciler: bool | None = None) -> FastAPI:
     settings = get_settings()
     run_reconciler = settings.distributed if reconciler is None else reconciler
@@ -52,7 +68,7 @@ def create_app(*, reconciler: bool | None = None) -> FastAPI:
         parsing.shutdown()
 
     app = FastAPI(title="lvmcal", version=metrology.__version__, description=DESCRIPTION,
-                  lifespan=lifespan)
+                  lifespan=lifespan, generate_unique_id_function=operation_id)
     problems.install(app)
     v1 = APIRouter(prefix="/v1")
     for r in (health.router, networks.router, jobs.router, *_extra_routers()):

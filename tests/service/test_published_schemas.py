@@ -25,3 +25,13 @@ def test_upload_schema_rejects_what_the_api_rejects():
                      "wmps.import"}
     selfcal = schema["$defs"]["MultilaterationSelfCalData"]
     assert selfcal["additionalProperties"] is False and "lengths" in selfcal["required"]
+
+
+def test_operation_ids_are_stable_readable_and_unique():
+    from service.api.app import create_app
+
+    spec = create_app().openapi()
+    ids = [op["operationId"] for path in spec["paths"].values() for op in path.values()]
+    assert len(ids) == len(set(ids))
+    assert not [i for i in ids if "_v1_" in i or i.endswith(("_get", "_post", "_put"))]
+    assert {"upload_session", "get_job", "approve_version", "list_audit_events"} <= set(ids)

@@ -68,3 +68,12 @@ class JobResultOut(BaseModel):
     summary: dict[str, Any]
     result: dict[str, Any]
     calibration_version: dict[str, Any] | None = None
+
+
+class JobList(BaseModel):
+    """A page of jobs, newest first."""
+
+    items: list[JobOut]
+    next_cursor: str | None = Field(None, description="Pass as ?cursor= for the next page "
+                                    "(null: this is the last page).")
+

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
 from contextlib import contextmanager
+from datetime import datetime
+from typing import Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
+from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session, undefer
 
 from schemas.csv_tables import is_multipart
-from schemas.jobs import CreatedVersion, JobOut, JobResultOut, SessionAccepted
+from schemas.jobs import CreatedVersion, JobList, JobOut, JobResultOut, SessionAccepted
 from service.api import parsing
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
@@ -20,6 +24,7 @@ from service.dispatch import publish_job
 from service.security import Actor, current_actor
 from service.usecases import jobs as jobs_uc
 from service.usecases import sessions as sessions_uc
+from service.usecases.errors import Unprocessable
 from service.usecases.reports import report_state
 
 router = APIRouter(tags=["sessions and jobs"])
@@ -197,15 +202,41 @@ def get_session_raw(session_id: str, db: Session = Depends(db_session)) -> Respo
                     headers={"Digest": f"sha-256={s.sha256}", "ETag": f'"{s.sha256}"'})
 
 
-@router.get("/jobs", response_model=list[JobOut], summary="List jobs")
-def list_jobs(network_id: str | None = None, status_: str | None = Query(None, alias="status"),
-              limit: int = Query(50, ge=1, le=500), db: Session = Depends(db_session)):
-    stmt = select(Job).order_by(Job.created_at.desc()).limit(limit)
+@router.get("/jobs", response_model=JobList, summary="List jobs, newest first (cursor pages)",
+            responses={422: {"description": "Unknown status or a malformed cursor"}})
+def list_jobs(network_id: str | None = Query(None, max_length=64),
+              status_: Literal["queued", "running", "succeeded", "failed"] | None = Query(
+                  None, alias="status"),
+              limit: int = Query(50, ge=1, le=500),
+              cursor: str | None = Query(None, max_length=200,
+                                         description="next_cursor of the previous page"),
+              db: Session = Depends(db_session)) -> JobList:
+    stmt = select(Job).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
     if network_id:
         stmt = stmt.where(Job.network_id == network_id)
     if status_:
         stmt = stmt.where(Job.status == status_)
-    return jobs_out(db, list(db.execute(stmt).scalars()))
+    if cursor:
+        at, after_id = _parse_cursor(cursor)
+        stmt = stmt.where(or_(Job.created_at < at, and_(Job.created_at == at,
+                                                        Job.id < after_id)))
+    rows = list(db.execute(stmt).scalars())
+    nxt = None
+    if len(rows) == limit:
+        last = rows[-1]
+        nxt = base64.urlsafe_b64encode(
+            f"{last.created_at.isoformat()}|{last.id}".encode()).decode()
+    return JobList(items=jobs_out(db, rows), next_cursor=nxt)
+
+
+def _parse_cursor(cursor: str) -> tuple[datetime, str]:
+    """(created_at, id) of the last job of the previous page; 422 if malformed."""
+    try:
+        at, job_id = base64.urlsafe_b64decode(cursor.encode()).decode().split("|", 1)
+        return datetime.fromisoformat(at), job_id
+    except (ValueError, UnicodeDecodeError, binascii.Error):
+        raise Unprocessable("cursor is not a next_cursor of this list", field="cursor",
+                            reason="bad_cursor") from None
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="A job's state")

@@ -86,3 +86,34 @@ def wait_for(predicate: Callable[[], object], timeout: float = 60, what: str = "
             return value
         time.sleep(0.1)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_serve(live_env: dict[str, str], tmp_path, port: int) -> subprocess.Popen:
+    """``lvmcal serve --port PORT`` (the README's run command) in its own process group,
+    logging to tmp_path/serve.log; returns once the API answers ready."""
+    import httpx
+
+    log = open(tmp_path / "serve.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
+                            env={**os.environ, **live_env}, cwd=ROOT, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+    def ready():
+        try:
+            return httpx.get(f"http://127.0.0.1:{port}/v1/health/ready",
+                             timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return proc.poll() is not None and "exited"  # stop waiting for a dead server
+
+    state = wait_for(ready, 60, "the API to be ready")
+    assert state is True, (tmp_path / "serve.log").read_text(errors="replace")[-3000:]
+    return proc
+

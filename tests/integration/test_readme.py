@@ -15,8 +15,7 @@ import sys
 import httpx
 
 from tests.conftest import ROOT
-from tests.integration.conftest import wait_for
-from tests.integration.test_serve_command import _free_port
+from tests.integration.conftest import free_port, start_serve, wait_for
 
 MARK = "<!-- walkthrough -->"
 
@@ -38,22 +37,12 @@ def test_readme_walkthrough_runs_as_written(live_env, tmp_path):
     # the server: started here (same command), on a free port instead of 8000
     assert script.count("scripts/serve &") == 1
     script = script.replace("scripts/serve &", "", 1)
-    port = _free_port()
+    port = free_port()
     script = script.replace("127.0.0.1:8000", f"127.0.0.1:{port}")
-    log = open(tmp_path / "serve.log", "wb")
     env = {**os.environ, **live_env}
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-                            env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    proc = start_serve(live_env, tmp_path, port)
     base = f"http://127.0.0.1:{port}"
     try:
-        def ready():
-            try:
-                return httpx.get(base + "/v1/health/ready", timeout=2).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        wait_for(ready, 60, "the API to be ready")
         run = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", script], cwd=ROOT, env=env,
                              capture_output=True, text=True, timeout=600)
         out = run.stdout + run.stderr

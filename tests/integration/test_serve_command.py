@@ -4,39 +4,21 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 
 import httpx
 import numpy as np
 
-from tests.conftest import ROOT
-from tests.integration.conftest import wait_for
+from tests.integration.conftest import free_port, start_serve, wait_for
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_serve_runs_api_and_worker(live_env, tmp_path):
-    port = _free_port()
-    log = open(tmp_path / "serve.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-                            env={**os.environ, **live_env}, cwd=ROOT, stdout=log,
-                            stderr=subprocess.STDOUT, start_new_session=True)
+    port = free_port()
+    proc = start_serve(live_env, tmp_path, port)
     base = f"http://127.0.0.1:{port}"
     try:
-        def ready():
-            try:
-                return httpx.get(base + "/v1/health/ready", timeout=2).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        wait_for(ready, 60, "the API to be ready")
         with httpx.Client(base_url=base, timeout=30) as c:
             assert c.post("/v1/networks", json={"id": "cell-s", "name": "S",
                                                 "kind": "multilateration"}).status_code == 201

@@ -9,19 +9,14 @@ from scipy import stats
 
 from service.usecases.jobs import execute_job
 from service.usecases.reports import render_report
+from tests.support.jobs import run_upload
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
 from tests.support.wmps_sessions import measure_upload, orientation_upload
 
 REVIEWER = {"X-Actor": "rita.reviewer", "X-Roles": "reviewer"}
 
 
-def _run(client, body: dict) -> dict:
-    r = client.post("/v1/sessions", json=body)
-    assert r.status_code == 202, r.text
-    job_id = r.json()["job"]["id"]
-    if execute_job(job_id, "test-worker") == "succeeded":
-        render_report(job_id)  # the documents, as the runner renders them next
-    return client.get(f"/v1/jobs/{job_id}").json()
+_run = run_upload
 
 
 def _approve_and_activate(client, network: str, number: int) -> None:

@@ -16,13 +16,13 @@ from sqlalchemy import select, text
 from service.db.engine import unit_of_work
 from service.db.models import Artifact, AuditEvent, CalibrationVersion
 from service.usecases.jobs import execute_job
-from service.usecases.reports import render_report
 from tests.service.test_registry_support import (
     NOMINAL_STATIONS,
     add_version,
     calibration_from,
     plausible_covariance,
 )
+from tests.support.jobs import run_upload
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
 
 RITA = {"X-Actor": "rita", "X-Roles": "reviewer"}
@@ -39,13 +39,7 @@ def _session(net: str, seed: int = 21, m: int = 20) -> dict:
                           nominal=st + rng.uniform(-200, 200, st.shape))
 
 
-def _run(client, body: dict) -> dict:
-    r = client.post("/v1/sessions", json=body)
-    assert r.status_code == 202, r.text
-    job_id = r.json()["job"]["id"]
-    if execute_job(job_id, "test-worker") == "succeeded":
-        render_report(job_id)  # the documents, as the runner renders them next
-    return client.get(f"/v1/jobs/{job_id}").json()
+_run = run_upload
 
 
 def _strict_network(client, net: str = "cell-strict") -> str:

@@ -81,12 +81,12 @@ def jobs_to_republish(limit: int = 100) -> list[str]:
 def renderings_to_republish(limit: int = 20) -> list[str]:
     """Succeeded jobs whose documents are still due ``requeue_after_s`` after the job
     finished (or after their last claim)."""
-    from service.usecases.reports import _due
+    from service.usecases.reports import due_for_rendering
 
     s = get_settings()
     old = utcnow() - timedelta(seconds=s.requeue_after_s)
     with unit_of_work() as db:
-        stmt = select(Job.id).where(_due(), Job.finished_at < old, or_(
+        stmt = select(Job.id).where(due_for_rendering(), Job.finished_at < old, or_(
             Job.report_claimed_at.is_(None), Job.report_claimed_at < old)
         ).order_by(Job.finished_at).limit(limit)
         return list(db.execute(stmt).scalars())

@@ -74,19 +74,11 @@ def out_of_plane_jacobian(points: np.ndarray) -> np.ndarray:
     return G
 
 
-def nominal_z_covariance(points: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
-    """Covariance (K, K) of the out-of-plane coordinates of ``points`` (N, 3) whose
-    coordinates have the standard uncertainties ``sigmas`` (N,) (isotropic, independent)."""
-    G = out_of_plane_jacobian(points)
-    Gs = G * np.asarray(sigmas, float)[None, :, None]
-    Gf = Gs.reshape(G.shape[0], -1)
-    return Gf @ Gf.T
-
-
 def nominal_z_and_covariance(points: np.ndarray, sigmas: np.ndarray
                              ) -> tuple[np.ndarray, np.ndarray]:
-    """(:func:`out_of_plane_coordinates`, :func:`nominal_z_covariance`) in one pass,
-    without forming the (K, N, 3) Jacobian (the self-calibration's hot path: ~20 µs).
+    """(:func:`out_of_plane_coordinates`, and their covariance G diag(sigma^2) G^T with G
+    :func:`out_of_plane_jacobian`) in one pass, without forming the (K, N, 3) Jacobian (the
+    self-calibration's hot path: ~20 µs); ``sigmas`` (N,) isotropic, independent.
 
     With g_k the in-plane offset of point k over |u x v| and [a]_x the cross-product
     matrix: dz_k/dB2 = v x g_k, dz_k/dB3 = g_k x u, dz_k/dB1 = -n - dB2 - dB3 and

@@ -13,7 +13,7 @@ kinds and their callers do not import each other.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:
@@ -49,7 +49,6 @@ class Outcome:
     summary: dict[str, Any]
     calibration: NewCalibration | None = None
     report: dict[str, Any] | None = None
-    artifacts: list[tuple[str, str, bytes]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)

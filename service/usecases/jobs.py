@@ -21,7 +21,6 @@ The functions follow that order, top to bottom.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 import time
@@ -35,8 +34,6 @@ from metrology.errors import MetrologyError
 from service.audit import append_event
 from service.db.engine import unit_of_work
 from service.db.models import (
-    Artifact,
-    CalibrationVersion,
     Job,
     JobResult,
     MeasurementSession,
@@ -187,23 +184,18 @@ def execute_job(job_id: str, worker: str,
             return "failed"
 
 
-def store_outcome(db: Session, claim: Claim, outcome: Outcome) -> str | None:
-    """Write the result, its artifacts and the calibration version (with their audit events).
+def store_outcome(db: Session, claim: Claim, outcome: Outcome) -> None:
+    """Write the result, its JSON QA report and the calibration version (with their audit
+    events), in the caller's transaction, before :func:`mark_succeeded`.
 
-    The job stays ``running``: :func:`mark_succeeded` finishes it once the version's report
-    is stored too. The job report's verdict goes into the summary (``qa_verdict``) and, with
-    its checks and tolerances, onto the new version: one verdict per computation.
-    Idempotent per job: if an earlier attempt of this job stored its outcome and then died,
-    nothing is written again and that attempt's version is returned.
-    Returns the id of the job's calibration version, if it has one.
+    The job report's verdict goes into the summary (``qa_verdict``) and, with its checks
+    and tolerances, onto the new version: one verdict per computation. Idempotent per job:
+    if an earlier attempt of this job stored its outcome, nothing is written again.
     """
     job = db.get(Job, claim.job_id)
-    existing = db.execute(select(CalibrationVersion.id).where(
-        CalibrationVersion.job_id == job.id)).scalar_one_or_none()
     if db.execute(select(JobResult.id).where(JobResult.job_id == job.id)).first():
-        return existing
+        return
     sess = db.get(MeasurementSession, job.session_id)
-    version = None
     qa = qa_of_report(outcome.report)
     outcome.summary["qa_verdict"] = qa["verdict"]["status"] if qa else None
     if outcome.calibration is not None:
@@ -218,10 +210,7 @@ def store_outcome(db: Session, claim: Claim, outcome: Outcome) -> str | None:
                 "id": version.id, "number": version.number}
     db.add(JobResult(job_id=job.id, summary=outcome.summary, payload=outcome.result,
                      report=outcome.report))
-    for name, media_type, content in outcome.artifacts:
-        db.add(Artifact(job_id=job.id, name=name, media_type=media_type, content=content,
-                        sha256=hashlib.sha256(content).hexdigest()))
-    return version.id if version is not None else None
+
 
 def mark_succeeded(db: Session, claim: Claim) -> None:
     """Finish a job whose outcome is stored: status, timings and the job.succeeded event;
@@ -237,9 +226,11 @@ def mark_succeeded(db: Session, claim: Claim) -> None:
                  subject_id=job.id, network_id=job.network_id,
                  details={"attempt": claim.attempt, "summary": _small(summary)})
 
+
 def _still_owned(db: Session, claim: Claim) -> bool:
     row = db.execute(select(Job).where(_owned(claim)).with_for_update()).scalar_one_or_none()
     return row is not None
+
 
 def _fail(claim: Claim, error: dict) -> str:
     with unit_of_work() as db:
@@ -248,6 +239,7 @@ def _fail(claim: Claim, error: dict) -> str:
         _finish_failed(db, db.get(Job, claim.job_id), error, claim.worker)
     return "failed"
 
+
 def _finish_failed(db: Session, job: Job, error: dict, worker: str) -> None:
     now = utcnow()
     job.status, job.error, job.finished_at = "failed", error, now
@@ -255,6 +247,7 @@ def _finish_failed(db: Session, job: Job, error: dict, worker: str) -> None:
         job.duration_s = (now - job.started_at).total_seconds()
     append_event(db, actor=f"worker:{worker}", action="job.failed", subject_type="job",
                  subject_id=job.id, network_id=job.network_id, details=error)
+
 
 def _small(summary: dict) -> dict:
     return {k: v for k, v in summary.items() if isinstance(v, int | float | str | bool | None)}

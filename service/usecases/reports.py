@@ -33,8 +33,9 @@ from service.settings import get_settings
 log = logging.getLogger(__name__)
 
 
-def _due():
-    """Jobs whose documents are due for rendering now."""
+def due_for_rendering():
+    """SQL condition: succeeded jobs whose documents are due for rendering now (pending, a
+    claim gone silent, or a failed attempt due for a retry); shared with the reconciler."""
     s = get_settings()
     now = utcnow()
     stale = now - timedelta(seconds=s.stale_after_s)
@@ -49,14 +50,14 @@ def _due():
 def reports_to_render(limit: int = 10) -> list[str]:
     """Ids of succeeded jobs whose documents are due (oldest first)."""
     with unit_of_work() as db:
-        return list(db.execute(select(Job.id).where(_due()).order_by(Job.finished_at)
+        return list(db.execute(select(Job.id).where(due_for_rendering()).order_by(Job.finished_at)
                                .limit(limit)).scalars())
 
 
 def claim_report(job_id: str) -> int | None:
     """Claim the rendering of ``job_id``'s documents; the attempt number, or None."""
     with unit_of_work() as db:
-        res = db.execute(update(Job).where(Job.id == job_id, _due())
+        res = db.execute(update(Job).where(Job.id == job_id, due_for_rendering())
                          .values(report_status="rendering",
                                  report_attempts=Job.report_attempts + 1,
                                  report_claimed_at=utcnow())
@@ -125,6 +126,12 @@ def render_report(job_id: str) -> str:
 def render_due_reports(limit: int = 1) -> int:
     """Render up to ``limit`` due job documents (a runner's idle work); how many got ready."""
     return sum(render_report(job_id) == "ready" for job_id in reports_to_render(limit))
+
+
+def documents_not_ready(job: Job) -> bool:
+    """Whether the job's documents are still to come: pending, being rendered, or failed and
+    retried (a job without a rendering state has none to wait for)."""
+    return job.report_status in ("pending", "rendering", "failed")
 
 
 def report_state(job: Job) -> str | None:

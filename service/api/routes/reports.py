@@ -34,6 +34,7 @@ from service.db.models import Network as NetworkRow
 from service.registry import export
 from service.settings import get_settings
 from service.usecases import jobs as jobs_uc
+from service.usecases.reports import documents_not_ready
 
 router = APIRouter(tags=["reports"])
 
@@ -151,7 +152,7 @@ def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> 
             return _not_found(request, f"job {job_id} has no QA report")
         body = json.dumps(res.report, ensure_ascii=False).encode()
         return _send("json", body, stem)
-    if art is None and job.report_status in ("pending", "rendering", "failed"):
+    if art is None and documents_not_ready(job):
         return _not_ready(request, job, f"the {fmt.upper()} report of job {job_id}")
     if art is None:
         why = " (PDF rendering is disabled or failed; see the JSON report's 'rendering')" \
@@ -203,7 +204,7 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
     art = _artifact(db, f"report.{fmt}", version_id=v.id)
     if art is None and v.job_id:
         job = db.get(Job, v.job_id)
-        if job is not None and job.report_status in ("pending", "rendering", "failed"):
+        if job is not None and documents_not_ready(job):
             return _not_ready(request, job, f"the {fmt.upper()} report of version {number}")
     if art is None:
         return _not_found(request, f"calibration version {number} of {network_id!r} has no "

@@ -27,7 +27,8 @@ def _extra_routers() -> list[APIRouter]:
     """Routers of optional feature packages (registry, audit, reports) when present."""
     out = []
     for mod in ("service.api.routes.versions", "service.api.routes.audit",
-                "service.api.routes.reports"):
+                "service.api.routes.reports", "service.api.routes.exports",
+                "service.api.routes.webhooks", "service.api.routes.keys"):
         try:
             out.append(__import__(mod, fromlist=["router"]).router)
         except ModuleNotFoundError as exc:

@@ -61,7 +61,8 @@ def install(app: FastAPI) -> None:
         errs = [{"field": exc.field, "reason": exc.reason, "message": exc.detail}] \
             if exc.field else []
         return problem(exc.status, exc.title, detail=exc.detail, instance=request.url.path,
-                       errors=errs, type_=TYPE_BASE + exc.reason)
+                       errors=errs, type_=TYPE_BASE + exc.reason,
+                       headers=dict(exc.headers) or None)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):

@@ -42,6 +42,8 @@ def canonical_event(ev: AuditEvent) -> str:
         "after_sha256": ev.after_sha256,
         "details": ev.details or {},
     }
+    if ev.site_id is not None:  # events without a network (migration 0006)
+        body["site_id"] = ev.site_id
     return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
@@ -60,6 +62,7 @@ def append_event(
     before_sha256: str | None = None,
     after_sha256: str | None = None,
     details: dict[str, Any] | None = None,
+    site_id: str | None = None,
 ) -> AuditEvent:
     """Append one event in the caller's transaction (it commits with the change it records)."""
     head = db.execute(select(AuditHead).where(AuditHead.id == 1).with_for_update()).scalar_one()
@@ -75,6 +78,7 @@ def append_event(
         after_sha256=after_sha256,
         details=details or {},
         prev_hash=head.hash,
+        site_id=site_id,
     )
     ev.hash = _link(head.hash, ev)
     db.add(ev)

@@ -78,6 +78,10 @@ class Network(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     # Highest calibration version number issued; bumped under a row lock.
     last_version: Mapped[int] = mapped_column(Integer, default=0)
+    # The plant / tenant the network belongs to: only keys of this site see it and what
+    # hangs off it (sessions, jobs, versions, reports, audit events; migration 0006).
+    site_id: Mapped[str] = mapped_column(String(64), index=True, default="default",
+                                         server_default="default")
 
     __table_args__ = (CheckConstraint("kind IN ('multilateration', 'wmps')", name="kind"),)
 
@@ -263,6 +267,8 @@ class AuditEvent(Base):
     details: Mapped[dict] = mapped_column(JSONType, default=dict)
     prev_hash: Mapped[str] = mapped_column(String(64))
     hash: Mapped[str] = mapped_column(String(64), unique=True)
+    # the site of an event without a network (API keys; migration 0006); hashed when set
+    site_id: Mapped[str | None] = mapped_column(String(64), index=True)
 
 
 class AuditHead(Base):
@@ -273,3 +279,29 @@ class AuditHead(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     seq: Mapped[int] = mapped_column(BigInteger, default=0)
     hash: Mapped[str] = mapped_column(String(64))
+
+
+class ApiKey(Base):
+    """An API key: only its SHA-256 is stored (the key is shown once, at creation).
+
+    A key is ``lvmcal_<id>_<secret>``; ``id`` finds the row, the hash of the whole key is
+    compared in constant time. Revoked or expired keys are refused (401). Once any key
+    exists the service needs a key on every request but liveness and readiness.
+    """
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    site_id: Mapped[str] = mapped_column(String(64), index=True)
+    name: Mapped[str] = mapped_column(String(200))  # the actor (normalised)
+    roles: Mapped[list] = mapped_column(JSONType)
+    key_sha256: Mapped[str] = mapped_column(String(64))
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    revoked_by: Mapped[str | None] = mapped_column(String(200))
+
+
+# webhook subscriptions and deliveries (their own module; part of the same metadata)
+from service.db import webhook_models as _webhook_models  # noqa: E402,F401

@@ -1,0 +1,1 @@
+"""Webhook tables (subscriptions and deliveries); filled in by the webhooks work."""

@@ -37,6 +37,7 @@ import re
 import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 from fastapi import Depends, Header
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -68,7 +69,7 @@ _bearer = HTTPBearer(auto_error=False, description="An API key: lvmcal_<id>_<sec
 
 class Unauthorized(UseCaseError):
     status, title, reason = 401, "Unauthorized", "unauthorized"
-    headers = {"WWW-Authenticate": 'Bearer realm="lvmcal"'}
+    headers: ClassVar[dict[str, str]] = {"WWW-Authenticate": 'Bearer realm="lvmcal"'}
 
 
 def normalise_actor(name: str) -> str:

@@ -9,7 +9,7 @@ from fastapi.routing import APIRoute
 
 import metrology
 from schemas.sessions import SessionUpload
-from service.api import problems
+from service.api import observability, problems
 from service.api.routes import health, jobs, networks
 from service.settings import get_settings
 
@@ -76,6 +76,7 @@ def create_app(*, reconciler: bool | None = None) -> FastAPI:
         v1.include_router(r)
     app.include_router(v1)
     app.add_middleware(problems.BodySizeLimit, max_bytes=settings.max_body_bytes)
+    observability.install(app)
 
     original = app.openapi
 

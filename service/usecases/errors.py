@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 
 class UseCaseError(Exception):
     status = 400
     title = "Bad request"
     reason = "bad_request"
-    headers: dict[str, str] = {}  # sent with the problem (WWW-Authenticate, Retry-After)
+    headers: ClassVar[dict[str, str]] = {}  # sent with the problem (WWW-Authenticate, Retry-After)
 
     def __init__(self, detail: str, *, field: str | None = None, reason: str | None = None):
         super().__init__(detail)

@@ -10,11 +10,12 @@ sends it as ``Authorization: Bearer <key>`` (or ``X-API-Key: <key>``). Once any 
 * a valid key without the role an operation needs: **403** problem (``missing_role``).
 
 **Roles.** ``submitter`` (create networks, upload sessions, read), ``reviewer`` (approve /
-reject / activate / retire versions, set tolerances, read, audit), ``auditor`` (read-only,
-including the audit chain), ``admin`` (everything of its site, including keys and
-webhooks). Each operation names one *permission*; :data:`PERMISSIONS` says which roles
-hold it. Every ``/v1`` route declares its permission with :func:`requires` (the app refuses
-to start otherwise; a test checks every role on every route).
+reject / activate / retire versions, create networks, set tolerances, read, audit),
+``auditor`` (read-only, including the audit chain), ``admin`` (everything of its site,
+including keys and webhooks). Each operation names one *permission*; :data:`PERMISSIONS`
+says which roles hold it. Every ``/v1`` route but health declares its permission with
+:func:`requires` (:func:`route_permissions` reads them; tests/service/test_access.py checks
+that none is missing and tries every role on every route).
 
 **Sites.** A key belongs to a site; the networks of other sites, and everything that hangs
 off them, answer 404 (:func:`service.usecases.scope.visible_network`).
@@ -54,6 +55,7 @@ ROLES = ("submitter", "reviewer", "auditor", "admin")
 PERMISSIONS: dict[str, frozenset[str]] = {
     "read": frozenset({"submitter", "reviewer", "auditor", "admin"}),
     "submit": frozenset({"submitter", "admin"}),
+    "register": frozenset({"submitter", "reviewer", "admin"}),  # create networks
     "review": frozenset({"reviewer", "admin"}),
     "audit": frozenset({"reviewer", "auditor", "admin"}),
     "admin": frozenset({"admin"}),
@@ -164,3 +166,19 @@ def requires(permission: str) -> Callable[..., Actor]:
     dependency.permission = permission  # read by the app's start-up check and the docs
     dependency.__name__ = f"requires_{permission}"
     return dependency
+
+
+def route_permissions(app) -> dict[str, set[str]]:
+    """operationId -> the permissions its dependencies require (empty set: public)."""
+
+    def walk(dependant, out: set[str]) -> set[str]:
+        for dep in dependant.dependencies:
+            if getattr(dep.call, "permission", None):
+                out.add(dep.call.permission)
+            walk(dep, out)
+        return out
+
+    from fastapi.routing import APIRoute
+
+    return {r.unique_id: walk(r.dependant, set()) for r in app.routes
+            if isinstance(r, APIRoute)}

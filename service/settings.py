@@ -8,11 +8,10 @@ deployment (Celery workers); the jobs table stays the system of record in both.
 
 from __future__ import annotations
 
-import json
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -32,11 +31,6 @@ class Settings(BaseSettings):
     reconcile_every_s: float = Field(5.0, description="Reconciler period, seconds.")
     poll_interval_s: float = Field(0.25, description="Embedded runner idle poll period, seconds.")
 
-    api_tokens: dict[str, dict] = Field(
-        default_factory=dict,
-        description='Bearer tokens: {"<token>": {"name": "alice", "roles": ["submitter"]}}. '
-        "Empty = open development mode (actor from the X-Actor / X-Roles headers).",
-    )
     reports_pdf: bool = Field(
         True, description="Render the PDF of QA reports (HTML and JSON are always rendered)."
     )
@@ -47,11 +41,6 @@ class Settings(BaseSettings):
     failpoint_sleep_before_store_s: float = Field(
         0.0, description="Fault injection for tests: sleep after solving, before storing."
     )
-
-    @field_validator("api_tokens", mode="before")
-    @classmethod
-    def _parse_tokens(cls, v: object) -> object:
-        return json.loads(v) if isinstance(v, str) and v else (v or {})
 
     @property
     def sqlalchemy_url(self) -> str:

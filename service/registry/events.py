@@ -8,13 +8,22 @@ from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from service.db.models import AuditEvent, AuditHead
+from service.security import normalise_actor
+from service.usecases.scope import site_network_ids
 
 
-def list_events(db: Session, *, network_id: str | None = None, subject_id: str | None = None,
-                action: str | None = None, after: int | None = None,
+def list_events(db: Session, *, site: str | None = None, network_id: str | None = None,
+                subject_id: str | None = None, action: str | None = None,
+                actor: str | None = None, after: int | None = None,
                 limit: int = 100) -> list[AuditEvent]:
-    """Events in chain order (ascending seq) after cursor ``after`` (a seq)."""
+    """Events in chain order (ascending seq) after cursor ``after`` (a seq); with ``site``
+    only that site's: of its networks, or without a network but of the site (keys)."""
     stmt = select(AuditEvent).order_by(AuditEvent.seq).limit(limit)
+    if site is not None:
+        stmt = stmt.where(or_(AuditEvent.network_id.in_(site_network_ids(site)),
+                              AuditEvent.site_id == site))
+    if actor:
+        stmt = stmt.where(AuditEvent.actor == normalise_actor(actor))
     if network_id:
         stmt = stmt.where(AuditEvent.network_id == network_id)
     if subject_id:

@@ -38,7 +38,7 @@ from sqlalchemy.orm import Session
 from service.audit import append_event
 from service.db.models import CalibrationVersion, Network, utcnow
 from service.registry.versions import get_version, state_hash
-from service.security import Actor
+from service.security import Actor, normalise_actor
 from service.usecases.errors import Conflict, Forbidden, NotFound, Unprocessable, UseCaseError
 
 # action -> statuses it may start from, and the status it leads to.
@@ -127,7 +127,7 @@ def approve(db: Session, network_id: str, number: int, actor: Actor, meaning: st
     _lock_network(db, network_id)
     v = get_version(db, network_id, number)
     target = _check("approve", v, if_match)
-    if actor.name == v.created_by:
+    if normalise_actor(actor.name) == normalise_actor(v.created_by):
         raise Forbidden(f"{actor.name!r} created version {v.number} and cannot approve it; "
                         "a second person must review it", reason="self_approval")
     forced = _gate("approve", v, override)

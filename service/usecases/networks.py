@@ -6,6 +6,7 @@ import hashlib
 import json
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from schemas.networks import NetworkCreate, Tolerances
@@ -14,16 +15,24 @@ from service.db.models import Network
 from service.usecases.errors import Conflict, NotFound, Unprocessable
 
 
-def create_network(db: Session, body: NetworkCreate, actor: str) -> Network:
+def create_network(db: Session, body: NetworkCreate, actor: str, *,
+                   site: str = "default") -> Network:
+    """A new network of ``site``. Network ids are unique across sites (they name a cell in
+    URLs), so an id taken by another site is refused like one's own (409)."""
     if db.get(Network, body.id) is not None:
-        raise Conflict(f"network {body.id!r} already exists", field="id", reason="exists")
+        raise Conflict(f"network id {body.id!r} is taken", field="id", reason="exists")
     net = Network(
         id=body.id, name=body.name, kind=body.kind, description=body.description,
         instruments=[i.model_dump() for i in body.instruments],
         tolerances=body.tolerances.model_dump(), created_by=actor, last_version=0,
+        site_id=site,
     )
     db.add(net)
-    db.flush()
+    try:
+        with db.begin_nested():  # a concurrent creation of the same id: 409, not a 500
+            db.flush()
+    except IntegrityError:
+        raise Conflict(f"network id {body.id!r} is taken", field="id", reason="exists") from None
     append_event(db, actor=actor, action="network.created", subject_type="network",
                  subject_id=net.id, network_id=net.id, details={"kind": net.kind})
     return net
@@ -43,8 +52,12 @@ def get_network(db: Session, network_id: str, *, field: str | None = None,
     return net
 
 
-def list_networks(db: Session, *, limit: int, after: str | None) -> list[Network]:
-    stmt = select(Network).order_by(Network.id).limit(limit)
+def list_networks(db: Session, *, limit: int, after: str | None, site: str,
+                  kind: str | None = None) -> list[Network]:
+    """The site's networks in id order, after the id ``after``."""
+    stmt = select(Network).where(Network.site_id == site).order_by(Network.id).limit(limit)
+    if kind:
+        stmt = stmt.where(Network.kind == kind)
     if after:
         stmt = stmt.where(Network.id > after)
     return list(db.execute(stmt).scalars())

@@ -10,7 +10,7 @@ from __future__ import annotations
 from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
-from service.db.models import Network
+from service.db.models import Job, MeasurementSession, Network
 from service.usecases.errors import NotFound
 
 
@@ -32,3 +32,21 @@ def require_visible(db: Session, network_id: str, site: str, what: str) -> None:
 def site_network_ids(site: str) -> Select:
     """``SELECT id FROM networks WHERE site_id = :site`` (for IN filters)."""
     return select(Network.id).where(Network.site_id == site)
+
+
+def visible_job(db: Session, job_id: str, site: str) -> Job:
+    """The job if its network belongs to ``site``; 404 (as if absent) otherwise."""
+    job = db.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"job {job_id!r} not found")
+    require_visible(db, job.network_id, site, f"job {job_id!r}")
+    return job
+
+
+def visible_session(db: Session, session_id: str, site: str) -> MeasurementSession:
+    """The session if its network belongs to ``site``; 404 (as if absent) otherwise."""
+    sess = db.get(MeasurementSession, session_id)
+    if sess is None:
+        raise NotFound(f"session {session_id!r} not found")
+    require_visible(db, sess.network_id, site, f"session {session_id!r}")
+    return sess

@@ -17,6 +17,8 @@ import httpx
 from tests.conftest import ROOT
 from tests.integration.conftest import free_port, start_serve, wait_for
 
+AUDITOR = {"X-Actor": "audrey", "X-Roles": "auditor"}
+
 MARK = "<!-- walkthrough -->"
 
 
@@ -57,7 +59,8 @@ def test_readme_walkthrough_runs_as_written(live_env, tmp_path):
             v8 = c.get("/v1/networks/cell-8/versions/1").json()
             assert v8["status"] == "active" and v8["qa_verdict"] == "fail", v8
             assert "25 um process budget" in (v8["review_override"] or ""), v8
-            events = c.get("/v1/audit/events", params={"network_id": "cell-8"}).json()
+            events = c.get("/v1/audit/events", params={"network_id": "cell-8"},
+                           headers=AUDITOR).json()
             items = events["items"] if isinstance(events, dict) else events
             actions = {e["action"]: e for e in items}
             assert {"version.approved", "version.activated"} <= set(actions), actions.keys()

@@ -19,6 +19,7 @@ from tests.service.test_registry_support import (
     calibration_from,
 )
 
+AUDITOR = {"X-Actor": "audrey", "X-Roles": "auditor"}
 BOB = Actor("bob", frozenset({"reviewer"}))
 _SQLITE_GUARDS = {
     verb: f"CREATE TRIGGER audit_events_no_{verb.lower()} BEFORE {verb} ON audit_events "
@@ -55,26 +56,29 @@ def _tamper(sql: str, **params) -> None:
 
 
 def test_lifecycle_events_are_listed_with_filters_and_cursor(client, history):
-    items = client.get("/v1/audit/events", params={"network_id": history}).json()["items"]
+    items = client.get("/v1/audit/events", params={"network_id": history},
+                       headers=AUDITOR).json()["items"]
     assert [e["action"] for e in items] == [
         "network.created", "version.created", "version.created", "version.created",
         "version.approved", "version.activated", "version.rejected"]
     assert all(e["actor"] and e["at"] and e["hash"] for e in items)
     assert [e["seq"] for e in items] == sorted(e["seq"] for e in items)
     v2 = client.get(f"/v1/networks/{history}/versions/2").json()
-    mine = client.get("/v1/audit/events", params={"subject_id": v2["id"]}).json()["items"]
+    mine = client.get("/v1/audit/events", params={"subject_id": v2["id"]},
+                      headers=AUDITOR).json()["items"]
     assert [e["action"] for e in mine] == ["version.created", "version.rejected"]
     assert mine[-1]["after_sha256"] == v2["state_sha256"]
     assert mine[-1]["details"]["reason"] == "outliers at B3"
-    page = client.get("/v1/audit/events", params={"limit": 3}).json()
-    nxt = client.get("/v1/audit/events", params={"limit": 100, "cursor": page["next_cursor"]})
+    page = client.get("/v1/audit/events", params={"limit": 3}, headers=AUDITOR).json()
+    nxt = client.get("/v1/audit/events", params={"limit": 100, "cursor": page["next_cursor"]},
+                     headers=AUDITOR)
     assert [e["seq"] for e in page["items"] + nxt.json()["items"]] == [e["seq"] for e in items]
-    assert client.get("/v1/audit/events", params={"action": "version.approved"}
-                      ).json()["items"][0]["actor"] == "bob"
+    assert client.get("/v1/audit/events", params={"action": "version.approved"},
+                      headers=AUDITOR).json()["items"][0]["actor"] == "bob"
 
 
 def test_untouched_chain_verifies(client, history, capsys):
-    r = client.get("/v1/audit/verify").json()
+    r = client.get("/v1/audit/verify", headers=AUDITOR).json()
     assert r == {"valid": True, "events": 7, "head_hash": r["head_hash"], "problems": [],
                  "versions_checked": None}
     assert cli(["audit-verify"]) == 0
@@ -87,12 +91,12 @@ def test_trigger_refuses_plain_update_and_delete(client, history, verb):
            "DELETE": "DELETE FROM audit_events WHERE seq = 3"}[verb]
     with pytest.raises(Exception, match="append-only"), unit_of_work() as db:
         db.execute(text(sql))
-    assert client.get("/v1/audit/verify").json()["valid"]
+    assert client.get("/v1/audit/verify", headers=AUDITOR).json()["valid"]
 
 
 def test_changing_one_row_is_detected(client, history, capsys):
     _tamper("UPDATE audit_events SET actor = 'mallory' WHERE seq = 5")
-    r = client.get("/v1/audit/verify").json()
+    r = client.get("/v1/audit/verify", headers=AUDITOR).json()
     assert not r["valid"]
     assert "event 5: content does not match its hash" in r["problems"]
     assert cli(["audit-verify"]) == 1
@@ -109,20 +113,20 @@ def test_rehashing_a_changed_row_still_breaks_the_next_link(client, history):
     ev.details = {**ev.details, "number": 99}
     _tamper("UPDATE audit_events SET details = :d, hash = :h WHERE seq = 4",
             d=json.dumps(ev.details), h=_link(ev.prev_hash, ev))
-    problems = client.get("/v1/audit/verify").json()["problems"]
+    problems = client.get("/v1/audit/verify", headers=AUDITOR).json()["problems"]
     assert "event 5: link to the previous event is broken" in problems
 
 
 def test_deleting_one_row_is_detected(client, history):
     _tamper("DELETE FROM audit_events WHERE seq = 4")
-    r = client.get("/v1/audit/verify").json()
+    r = client.get("/v1/audit/verify", headers=AUDITOR).json()
     assert not r["valid"] and r["events"] == 6
     assert "events 4..4 are missing" in r["problems"]
 
 
 def test_truncating_the_tail_is_detected(client, history):
     _tamper("DELETE FROM audit_events WHERE seq = 7")
-    r = client.get("/v1/audit/verify").json()
+    r = client.get("/v1/audit/verify", headers=AUDITOR).json()
     assert not r["valid"] and any("chain head says event 7" in p for p in r["problems"])
 
 
@@ -147,7 +151,7 @@ def test_postgres_application_role_cannot_change_or_bypass(client, history):
         with eng.begin() as c:
             c.execute(text(f"REVOKE ALL ON audit_events FROM {role}"))
             c.execute(text(f"DROP ROLE {role}"))
-    assert client.get("/v1/audit/verify").json()["valid"]
+    assert client.get("/v1/audit/verify", headers=AUDITOR).json()["valid"]
 
 
 def _tamper_versions(sql: str) -> None:
@@ -174,11 +178,12 @@ def _tamper_versions(sql: str) -> None:
 
 
 def test_version_content_tampering_is_detected(client, history, capsys):
-    assert client.get("/v1/audit/verify", params={"versions": True}).json()[
+    assert client.get("/v1/audit/verify", params={"versions": True}, headers=AUDITOR).json()[
         "versions_checked"] == 3
     _tamper_versions("UPDATE calibration_versions SET variance_factor = 0.5 WHERE number = 2")
-    assert client.get("/v1/audit/verify").json()["valid"]  # the chain itself is intact
-    r = client.get("/v1/audit/verify", params={"versions": True}).json()
+    assert client.get("/v1/audit/verify",
+                      headers=AUDITOR).json()["valid"]  # the chain itself is intact
+    r = client.get("/v1/audit/verify", params={"versions": True}, headers=AUDITOR).json()
     assert not r["valid"]
     assert r["problems"] == [f"version {history} #2: stored content does not match "
                              "content_sha256"]

@@ -22,6 +22,7 @@ from tests.service.test_registry_support import (
     plausible_covariance,
 )
 
+AUDITOR = {"X-Actor": "audrey", "X-Roles": "auditor"}
 ALICE = {"X-Actor": "alice", "X-Roles": "submitter,reviewer"}  # creates the versions
 BOB = {"X-Actor": "bob", "X-Roles": "reviewer"}
 CAROL = {"X-Actor": "carol", "X-Roles": "submitter"}
@@ -193,13 +194,16 @@ def test_history_filters_pagination_and_etag(client, network):
     _approve(client, numbers[1])
     r = client.get(BASE, params={"limit": 2})
     page = r.json()
-    assert [v["number"] for v in page["items"]] == [1, 2] and page["next_cursor"] == "2"
+    assert [v["number"] for v in page["items"]] == [1, 2] and page["next_cursor"]
     rest = client.get(BASE, params={"limit": 10, "cursor": page["next_cursor"]}).json()
     assert [v["number"] for v in rest["items"]] == [3, 4, 5] and rest["next_cursor"] is None
     approved = client.get(BASE, params={"status": "approved"}).json()["items"]
     assert [v["number"] for v in approved] == [2]
     assert client.get(BASE, params={"kind": "wmps.orientation"}).json()["items"] == []
     assert client.get(BASE, params={"status": "bogus"}).status_code == 422
+    for bad in ("2", "WzJd" * 3, "W3siYSI6MX1d", "WzkyMjMzNzIwMzY4NTQ3NzU4MDhd"):  # 2**63
+        r = client.get(BASE, params={"cursor": bad})
+        assert r.status_code == 422 and r.json()["errors"][0]["reason"] == "bad_cursor", bad
     r = client.get(f"{BASE}/3")
     assert r.status_code == 200 and "matrix" not in json.dumps(r.json()["covariance"])
     etag = r.headers["ETag"]
@@ -234,7 +238,7 @@ def test_record_json_has_everything_and_the_chain_head(client, network):
     assert len(rec["covariance"]["matrix"]) == 9
     assert [e["action"] for e in rec["audit"]["events"]] == [
         "version.created", "version.approved", "version.activated"]
-    verify = client.get("/v1/audit/verify").json()
+    verify = client.get("/v1/audit/verify", headers=AUDITOR).json()
     assert rec["audit"]["chain_head"]["hash"] == verify["head_hash"]
     assert rec["audit"]["verification"]["valid"] and rec["integrity"]["content_problems"] == []
     body = {k: v for k, v in rec.items() if k != "record_sha256"}

@@ -148,7 +148,7 @@ def test_version_report_downloads(reports_client):
     r = client.get("/v1/networks/cell-r/versions/1/report.pdf")
     assert r.content == PDF and r.headers["content-type"] == "application/pdf"
     r = client.get("/v1/networks/cell-r/versions/2/report.pdf")
-    assert r.status_code == 404 and "rendered when the version is created" in r.json()["detail"]
+    assert r.status_code == 404 and "none was rendered" in r.json()["detail"]
     r = client.get("/v1/networks/cell-r/versions/9/report")
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
 

@@ -25,6 +25,9 @@ from tests.service.test_registry_support import (
 from tests.support.jobs import run_upload
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
 
+AUDITOR = {"X-Actor": "audrey", "X-Roles": "auditor"}
+REVIEWER = {"X-Actor": "rita", "X-Roles": "reviewer"}  # tolerances need a reviewer
+
 RITA = {"X-Actor": "rita", "X-Roles": "reviewer"}
 MEANING = "residuals and uncertainties reviewed; approved for production use"
 OVERRIDE = ("station sigmas of 15 um are within the cell's 50 um budget; the tight "
@@ -45,7 +48,8 @@ _run = run_upload
 def _strict_network(client, net: str = "cell-strict") -> str:
     """A network whose tolerance on station sigmas no real calibration meets: FAIL."""
     r = client.post("/v1/networks", json={"id": net, "name": net, "kind": "multilateration",
-                                          "tolerances": {"max_parameter_sigma": 1e-6}})
+                                          "tolerances": {"max_parameter_sigma": 1e-6}},
+                    headers=REVIEWER)
     assert r.status_code == 201, r.text
     return net
 
@@ -130,7 +134,8 @@ def test_fail_candidate_override_approve_activate_walkthrough(client):
     assert v["activation_override"] == OVERRIDE + " (activation)"
 
     # the audit trail carries the verdict and both override reasons
-    ev = client.get("/v1/audit/events", params={"subject_id": v["id"]}).json()["items"]
+    ev = client.get("/v1/audit/events", params={"subject_id": v["id"]},
+                    headers=AUDITOR).json()["items"]
     assert [e["action"] for e in ev] == ["version.created", "version.approved",
                                          "version.activated"]
     assert ev[0]["details"]["qa_verdict"] == "fail"
@@ -139,7 +144,7 @@ def test_fail_candidate_override_approve_activate_walkthrough(client):
     assert ev[1]["details"]["override"]["qa_verdict"] == "fail"
     assert ev[1]["details"]["meaning"] == MEANING
     assert ev[2]["details"]["override"]["reason"] == OVERRIDE + " (activation)"
-    assert client.get("/v1/audit/verify").json()["valid"]
+    assert client.get("/v1/audit/verify", headers=AUDITOR).json()["valid"]
     rec = client.get(base + "/record.json").json()
     assert rec["approval"]["override"] == OVERRIDE and rec["version"]["qa_verdict"] == "fail"
     assert rec["activation"]["override"] == OVERRIDE + " (activation)"
@@ -374,7 +379,8 @@ def test_cli_submit_exits_0_on_pass(client, monkeypatch):
     get_settings.cache_clear()
     r = client.post("/v1/networks", json={"id": "cell-lax", "name": "lax",
                                           "kind": "multilateration",
-                                          "tolerances": {"max_pdop": 100.0}})
+                                          "tolerances": {"max_pdop": 100.0}},
+                    headers=REVIEWER)
     assert r.status_code == 201
     out, err = io.StringIO(), io.StringIO()
     code = submit(client, json.dumps(_session("cell-lax", seed=5)).encode(),

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import base64
-import binascii
 from contextlib import contextmanager
 from datetime import datetime
 from typing import Literal
@@ -19,13 +17,14 @@ from schemas.jobs import CreatedVersion, JobList, JobOut, JobResultOut, SessionA
 from service.api import parsing
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
-from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSession
+from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSession, Network
 from service.dispatch import publish_job
-from service.security import Actor, current_actor
-from service.usecases import jobs as jobs_uc
+from service.security import Actor, requires
 from service.usecases import sessions as sessions_uc
 from service.usecases.errors import Unprocessable
+from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
 from service.usecases.reports import report_state
+from service.usecases.scope import site_network_ids, visible_job, visible_session
 
 router = APIRouter(tags=["sessions and jobs"])
 _CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
@@ -136,7 +135,7 @@ def jobs_out(db: Session, jobs: list[Job]) -> list[JobOut]:
 )
 async def upload_session(request: Request, response: Response,
                          idempotency_key: str | None = Header(None, max_length=200),
-                         actor: Actor = Depends(current_actor)):
+                         actor: Actor = Depends(requires("submit"))):
     # only the body is read on the event loop; parsing, validation, the database and the
     # broker run in the thread pool, so a large upload never stalls other requests
     raw = await request.body()
@@ -172,6 +171,10 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
                        detail="; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
                        type_=TYPE_BASE + "validation")
     with contextmanager(db_session)() as db:  # the request's unit of work (commit / rollback)
+        net = db.get(Network, upload.network_id)
+        if net is not None and net.site_id != actor.site:  # as if it did not exist
+            raise Unprocessable(f"unknown network {upload.network_id!r}", field="network_id",
+                                reason="unknown_network")
         sess, job, created = sessions_uc.submit_session(db, upload, raw, stored_type,
                                                         actor.name, idempotency_key)
         db.commit()
@@ -186,8 +189,9 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
 
 
 @router.get("/sessions/{session_id}", summary="A session's metadata")
-def get_session(session_id: str, db: Session = Depends(db_session)) -> dict:
-    s = sessions_uc.get_session_row(db, session_id)
+def get_session(session_id: str, db: Session = Depends(db_session),
+                actor: Actor = Depends(requires("read"))) -> dict:
+    s = visible_session(db, session_id, actor.site)
     return {"id": s.id, "network_id": s.network_id, "kind": s.kind, "sha256": s.sha256,
             "size_bytes": s.size_bytes, "content_type": s.content_type,
             "measured_at": s.measured_at, "operator": s.operator,
@@ -196,7 +200,9 @@ def get_session(session_id: str, db: Session = Depends(db_session)) -> dict:
 
 
 @router.get("/sessions/{session_id}/raw", summary="The upload exactly as received")
-def get_session_raw(session_id: str, db: Session = Depends(db_session)) -> Response:
+def get_session_raw(session_id: str, db: Session = Depends(db_session),
+                    actor: Actor = Depends(requires("read"))) -> Response:
+    visible_session(db, session_id, actor.site)
     s = sessions_uc.get_session_row(db, session_id)
     return Response(s.raw, media_type=s.content_type,
                     headers={"Digest": f"sha-256={s.sha256}", "ETag": f'"{s.sha256}"'})
@@ -207,50 +213,49 @@ def get_session_raw(session_id: str, db: Session = Depends(db_session)) -> Respo
 def list_jobs(network_id: str | None = Query(None, max_length=64),
               status_: Literal["queued", "running", "succeeded", "failed"] | None = Query(
                   None, alias="status"),
-              limit: int = Query(50, ge=1, le=500),
-              cursor: str | None = Query(None, max_length=200,
-                                         description="next_cursor of the previous page"),
-              db: Session = Depends(db_session)) -> JobList:
-    stmt = select(Job).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
+              kind: str | None = Query(None, max_length=64, pattern=r"^[a-z]+\.[a-z]+$"),
+              limit: int = Query(50, ge=1, le=500), cursor: Cursor = None,
+              db: Session = Depends(db_session),
+              actor: Actor = Depends(requires("read"))) -> JobList:
+    stmt = (select(Job).where(Job.network_id.in_(site_network_ids(actor.site)))
+            .order_by(Job.created_at.desc(), Job.id.desc()).limit(limit))
+    if kind:
+        stmt = stmt.where(Job.kind == kind)
     if network_id:
         stmt = stmt.where(Job.network_id == network_id)
     if status_:
         stmt = stmt.where(Job.status == status_)
     if cursor:
-        at, after_id = _parse_cursor(cursor)
+        at, after_id = decode_cursor(cursor, datetime, str)
         stmt = stmt.where(or_(Job.created_at < at, and_(Job.created_at == at,
                                                         Job.id < after_id)))
     rows = list(db.execute(stmt).scalars())
     nxt = None
     if len(rows) == limit:
         last = rows[-1]
-        nxt = base64.urlsafe_b64encode(
-            f"{last.created_at.isoformat()}|{last.id}".encode()).decode()
+        nxt = encode_cursor(last.created_at, last.id)
     return JobList(items=jobs_out(db, rows), next_cursor=nxt)
 
 
-def _parse_cursor(cursor: str) -> tuple[datetime, str]:
-    """(created_at, id) of the last job of the previous page; 422 if malformed."""
-    try:
-        at, job_id = base64.urlsafe_b64decode(cursor.encode()).decode().split("|", 1)
-        return datetime.fromisoformat(at), job_id
-    except (ValueError, UnicodeDecodeError, binascii.Error):
-        raise Unprocessable("cursor is not a next_cursor of this list", field="cursor",
-                            reason="bad_cursor") from None
-
-
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="A job's state")
-def get_job(job_id: str, db: Session = Depends(db_session)) -> JobOut:
-    return jobs_out(db, [jobs_uc.get_job(db, job_id)])[0]
+def get_job(job_id: str, response: Response, db: Session = Depends(db_session),
+            actor: Actor = Depends(requires("read"))) -> JobOut:
+    out = jobs_out(db, [visible_job(db, job_id, actor.site)])[0]
+    if out.status in ("queued", "running"):  # polling stays: when to ask again
+        response.headers["Retry-After"] = "1"
+    return out
 
 
 @router.get("/jobs/{job_id}/result", response_model=JobResultOut,
             summary="A succeeded job's result (409 while it is not finished)")
-def get_job_result(job_id: str, request: Request, db: Session = Depends(db_session)):
-    job = jobs_uc.get_job(db, job_id)
+def get_job_result(job_id: str, request: Request, db: Session = Depends(db_session),
+                   actor: Actor = Depends(requires("read"))):
+    job = visible_job(db, job_id, actor.site)
     if job.status != "succeeded":
+        pending = job.status in ("queued", "running")
         return problem(409, "Job has no result", detail=f"job is {job.status}",
-                       instance=request.url.path, type_=TYPE_BASE + "not_finished")
+                       instance=request.url.path, type_=TYPE_BASE + "not_finished",
+                       headers={"Retry-After": "1"} if pending else None)
     res = db.execute(select(JobResult).options(undefer(JobResult.payload))
                      .where(JobResult.job_id == job_id)).scalar_one()
     body = JobResultOut(job_id=job.id, kind=job.kind, qa_verdict=res.summary.get("qa_verdict"),

@@ -29,12 +29,15 @@ from sqlalchemy.orm import Session, undefer
 from schemas.reports import Report
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
+from service.api.routes.versions import VersionNumber
 from service.db.models import Artifact, CalibrationVersion, Job, JobResult, MeasurementSession
 from service.db.models import Network as NetworkRow
 from service.registry import export
+from service.security import Actor, requires
 from service.settings import get_settings
 from service.usecases import jobs as jobs_uc
 from service.usecases.reports import documents_not_ready
+from service.usecases.scope import visible_job, visible_network
 
 router = APIRouter(tags=["reports"])
 
@@ -208,8 +211,8 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
             return _not_ready(request, job, f"the {fmt.upper()} report of version {number}")
     if art is None:
         return _not_found(request, f"calibration version {number} of {network_id!r} has no "
-                          f"{fmt.upper()} report (reports are rendered when the version is "
-                          "created)")
+                          f"{fmt.upper()} report (none was rendered for it: PDF rendering "
+                          "disabled, or a version registered without a job)")
     if not export.is_stale(v, art):
         return _send(fmt, art.content, stem, etag=art.sha256)
     content = export.current_document(v, art)  # JSON / HTML: the current state put in
@@ -231,27 +234,35 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
 
 @router.get("/jobs/{job_id}/report", responses=_RESPONSES,
             summary="A finished job's QA report (Accept: JSON, HTML or PDF)")
-def get_job_report(job_id: str, request: Request, db: Session = Depends(db_session)):
+def get_job_report(job_id: str, request: Request, db: Session = Depends(db_session),
+                   actor: Actor = Depends(requires("read"))):
+    visible_job(db, job_id, actor.site)
     return _job_report(job_id, negotiate(request.headers.get("accept")), request, db)
 
 
 @router.get("/jobs/{job_id}/report.{fmt}", responses=_RESPONSES,
             summary="A finished job's QA report in the named format")
 def get_job_report_as(job_id: str, fmt: Fmt, request: Request,
-                      db: Session = Depends(db_session)):
+                      db: Session = Depends(db_session),
+                      actor: Actor = Depends(requires("read"))):
+    visible_job(db, job_id, actor.site)
     return _job_report(job_id, fmt, request, db)
 
 
 @router.get("/networks/{network_id}/versions/{number}/report", responses=_RESPONSES,
             summary="A calibration version's QA report (Accept: JSON, HTML or PDF)")
-def get_version_report(network_id: str, number: int, request: Request,
-                       db: Session = Depends(db_session)):
+def get_version_report(network_id: str, number: VersionNumber, request: Request,
+                       db: Session = Depends(db_session),
+                       actor: Actor = Depends(requires("read"))):
+    visible_network(db, network_id, actor.site)
     return _version_report(network_id, number, negotiate(request.headers.get("accept")),
                            request, db)
 
 
 @router.get("/networks/{network_id}/versions/{number}/report.{fmt}", responses=_RESPONSES,
             summary="A calibration version's QA report in the named format")
-def get_version_report_as(network_id: str, number: int, fmt: Fmt, request: Request,
-                          db: Session = Depends(db_session)):
+def get_version_report_as(network_id: str, number: VersionNumber, fmt: Fmt,
+                          request: Request, db: Session = Depends(db_session),
+                          actor: Actor = Depends(requires("read"))):
+    visible_network(db, network_id, actor.site)
     return _version_report(network_id, number, fmt, request, db)

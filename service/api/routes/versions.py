@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
@@ -30,11 +30,23 @@ from service.db.models import Artifact, CalibrationVersion, Job
 from service.dispatch import request_report_refresh
 from service.registry import export, history, lifecycle
 from service.registry import versions as registry
-from service.security import Actor, current_actor
+from service.security import Actor, requires
+from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
 from service.usecases.reports import report_state
+from service.usecases.scope import visible_network
 
-router = APIRouter(prefix="/networks/{network_id}", tags=["calibration versions"])
 
+def _visible(network_id: str, db: Session = Depends(db_session),
+             actor: Actor = Depends(requires("read"))) -> None:
+    """Every route here: the network must belong to the caller's site (404 otherwise)."""
+    visible_network(db, network_id, actor.site)
+
+
+router = APIRouter(prefix="/networks/{network_id}", tags=["calibration versions"],
+                   dependencies=[Depends(_visible)])
+
+#: a version number as the database holds it (INTEGER): larger values are not versions
+VersionNumber = Annotated[int, Path(ge=1, le=2**31 - 1, description="Version number")]
 Alpha = Annotated[float, Query(gt=0, lt=0.5, description="Significance level (family-wise "
                                                           "with bonferroni).")]
 Correction = Annotated[str, Query(pattern="^(bonferroni|none)$",
@@ -119,13 +131,13 @@ def _json(body, etag: str | None = None, **headers: str) -> JSONResponse:
             summary="A network's calibration versions")
 def list_versions(network_id: str, status: VersionStatus | None = None,
                   kind: str | None = Query(None, max_length=64),
-                  limit: int = Query(50, ge=1, le=500),
-                  cursor: int | None = Query(None, ge=0, description="next_cursor of a page"),
+                  limit: int = Query(50, ge=1, le=500), cursor: Cursor = None,
                   db: Session = Depends(db_session)) -> VersionList:
     rows = registry.list_versions(db, network_id, status=status, kind=kind, limit=limit,
-                                  after=cursor)
+                                  after=decode_cursor(cursor, int))
     return VersionList(items=[summary_out(v) for v in rows],
-                       next_cursor=str(rows[-1].number) if len(rows) == limit else None)
+                       next_cursor=encode_cursor(rows[-1].number) if len(rows) == limit
+                       else None)
 
 
 @router.get("/versions/active", response_model=VersionOut,
@@ -142,7 +154,8 @@ def get_active(network_id: str, if_none_match: str | None = Header(None),
 
 @router.get("/versions/diff", response_model=DiffOut,
             summary="Changes between two versions, with a drift test per station")
-def diff(network_id: str, from_: int = Query(alias="from", ge=1), to: int = Query(ge=1),
+def diff(network_id: str, from_: int = Query(alias="from", ge=1, le=2**31 - 1),
+         to: int = Query(ge=1, le=2**31 - 1),
          alpha: Alpha = 0.05, correction: Correction = "bonferroni",
          db: Session = Depends(db_session)):
     body = history.diff_versions(db, network_id, from_, to, alpha=alpha,
@@ -153,7 +166,7 @@ def diff(network_id: str, from_: int = Query(alias="from", ge=1), to: int = Quer
 @router.get("/versions/{number}", response_model=VersionOut,
             summary="One version (ETag = state hash; If-None-Match -> 304)",
             responses={304: {"description": "Not modified"}})
-def get_version(network_id: str, number: int, if_none_match: str | None = Header(None),
+def get_version(network_id: str, number: VersionNumber, if_none_match: str | None = Header(None),
                 db: Session = Depends(db_session)):
     v = registry.get_version(db, network_id, number)
     report = report_state_of(db, v)
@@ -165,7 +178,7 @@ def get_version(network_id: str, number: int, if_none_match: str | None = Header
 @router.get("/versions/{number}/covariance", response_model=CovarianceOut,
             summary="The version's full covariance (JSON, or raw '<f8' bytes with "
                     "Accept: application/octet-stream)")
-def get_covariance(network_id: str, number: int, request: Request,
+def get_covariance(network_id: str, number: VersionNumber, request: Request,
                    if_none_match: str | None = Header(None),
                    db: Session = Depends(db_session)):
     v = registry.get_version(db, network_id, number, covariance=True)
@@ -185,7 +198,7 @@ def get_covariance(network_id: str, number: int, request: Request,
 
 @router.get("/versions/{number}/record.json", summary="The calibration record to file (everything, "
             "with the version's audit events and the chain head)")
-def get_record(network_id: str, number: int, db: Session = Depends(db_session)):
+def get_record(network_id: str, number: VersionNumber, db: Session = Depends(db_session)):
     record = export.version_record(db, network_id, number)
     name = f"{network_id}-v{number}-record.json"
     return _json(record, record["record_sha256"],
@@ -204,9 +217,9 @@ def _transition_response(db: Session, res: lifecycle.TransitionResult) -> JSONRe
              response_model=TransitionOut, responses=_TRANSITION_ERRORS,
              summary="Approve a candidate (reviewer; not its creator; a version whose QA "
                      "verdict is not pass needs an override)")
-def approve(network_id: str, number: int, body: ApproveBody,
+def approve(network_id: str, number: VersionNumber, body: ApproveBody,
             if_match: str | None = Header(None), db: Session = Depends(db_session),
-            actor: Actor = Depends(current_actor)):
+            actor: Actor = Depends(requires("review"))):
     res = lifecycle.approve(db, network_id, number, actor, body.meaning,
                             override=body.override.reason if body.override else None,
                             if_match=if_match)
@@ -216,9 +229,9 @@ def approve(network_id: str, number: int, body: ApproveBody,
 @router.post("/versions/{number}/reject",
              response_model=TransitionOut, responses=_TRANSITION_ERRORS,
              summary="Reject a candidate or approved version (reviewer)")
-def reject(network_id: str, number: int, body: ReasonBody,
+def reject(network_id: str, number: VersionNumber, body: ReasonBody,
            if_match: str | None = Header(None), db: Session = Depends(db_session),
-           actor: Actor = Depends(current_actor)):
+           actor: Actor = Depends(requires("review"))):
     res = lifecycle.reject(db, network_id, number, actor, body.reason, if_match=if_match)
     return _transition_response(db, res)
 
@@ -227,9 +240,9 @@ def reject(network_id: str, number: int, body: ReasonBody,
              response_model=TransitionOut, responses=_TRANSITION_ERRORS,
              summary="Make an approved version the active one; the previous one is superseded "
                      "(a version whose QA verdict is not pass needs an override)")
-def activate(network_id: str, number: int, body: ActivateBody | None = None,
+def activate(network_id: str, number: VersionNumber, body: ActivateBody | None = None,
              if_match: str | None = Header(None), db: Session = Depends(db_session),
-             actor: Actor = Depends(current_actor)):
+             actor: Actor = Depends(requires("review"))):
     override = body.override.reason if body and body.override else None
     res = lifecycle.activate(db, network_id, number, actor, body.reason if body else None,
                              override=override, if_match=if_match)
@@ -239,9 +252,9 @@ def activate(network_id: str, number: int, body: ActivateBody | None = None,
 @router.post("/versions/{number}/retire",
              response_model=TransitionOut, responses=_TRANSITION_ERRORS,
              summary="Retire a version from use (reviewer)")
-def retire(network_id: str, number: int, body: ReasonBody,
+def retire(network_id: str, number: VersionNumber, body: ReasonBody,
            if_match: str | None = Header(None), db: Session = Depends(db_session),
-           actor: Actor = Depends(current_actor)):
+           actor: Actor = Depends(requires("review"))):
     res = lifecycle.retire(db, network_id, number, actor, body.reason, if_match=if_match)
     return _transition_response(db, res)
 

@@ -17,6 +17,8 @@ import socket
 import time
 from contextlib import contextmanager
 
+from structlog.contextvars import bound_contextvars
+
 from service.db.engine import unit_of_work
 from service.settings import get_settings
 from service.usecases.jobs import (
@@ -73,11 +75,12 @@ class EmbeddedRunner:
         for job_id in ids:
             if self.stopping:
                 break
-            with time_limit(limit):
-                outcome = execute_job(job_id, self.name)
-            if outcome != "skipped":
-                log.info("job %s: %s", job_id, outcome)
-                done += 1
+            with bound_contextvars(job_id=job_id):  # on every log line of the job
+                with time_limit(limit):
+                    outcome = execute_job(job_id, self.name)
+                if outcome != "skipped":
+                    log.info("job %s: %s", job_id, outcome)
+                    done += 1
         return done
 
     def run_forever(self) -> None:

@@ -6,6 +6,7 @@ import os
 import socket
 
 from celery.exceptions import SoftTimeLimitExceeded
+from structlog.contextvars import bound_contextvars
 
 from service.usecases.jobs import JobTimeout, backfill_version_reports, execute_job
 from service.usecases.reports import render_due_reports, render_report
@@ -20,12 +21,13 @@ def worker_name() -> str:
 def run_job(self, job_id: str) -> str:
     """Run job ``job_id`` once; a duplicate delivery finds it claimed or finished and skips.
     A succeeded job's documents are queued behind the jobs already waiting."""
-    outcome = execute_job(job_id, worker_name(),
-                          timeout_errors=(JobTimeout, SoftTimeLimitExceeded))
-    if outcome == "succeeded":
-        from service.dispatch import publish_report
+    with bound_contextvars(job_id=job_id):  # on every log line of the job
+        outcome = execute_job(job_id, worker_name(),
+                              timeout_errors=(JobTimeout, SoftTimeLimitExceeded))
+        if outcome == "succeeded":
+            from service.dispatch import publish_report
 
-        publish_report(job_id)
+            publish_report(job_id)
     return outcome
 
 
@@ -34,7 +36,8 @@ def render_job_report(job_id: str | None = None) -> str:
     """Render the documents of job ``job_id`` (or of the oldest due job); idempotent."""
     if job_id is None:
         return str(render_due_reports())
-    return render_report(job_id)
+    with bound_contextvars(job_id=job_id):
+        return render_report(job_id)
 
 
 @app.task(name="lvmcal.backfill_version_reports", acks_late=True)

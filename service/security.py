@@ -169,7 +169,8 @@ def requires(permission: str) -> Callable[..., Actor]:
 
 
 def route_permissions(app) -> dict[str, set[str]]:
-    """operationId -> the permissions its dependencies require (empty set: public)."""
+    """operationId -> the permissions its dependencies require (empty set: public),
+    router-level dependencies included."""
 
     def walk(dependant, out: set[str]) -> set[str]:
         for dep in dependant.dependencies:
@@ -178,7 +179,13 @@ def route_permissions(app) -> dict[str, set[str]]:
             walk(dep, out)
         return out
 
-    from fastapi.routing import APIRoute
+    from fastapi import routing
 
-    return {r.unique_id: walk(r.dependant, set()) for r in app.routes
-            if isinstance(r, APIRoute)}
+    flat = getattr(routing, "_iter_routes_with_context", None)  # FastAPI >= 0.16x
+    pairs = flat(app.routes) if flat else ((r, None) for r in app.routes)
+    out: dict[str, set[str]] = {}
+    for route, ctx in pairs:
+        effective = ctx if ctx is not None else route
+        if isinstance(route, routing.APIRoute) and effective.dependant is not None:
+            out[effective.unique_id] = walk(effective.dependant, set())
+    return out

@@ -17,6 +17,7 @@ from schemas.jobs import CreatedVersion, JobList, JobOut, JobResultOut, SessionA
 from service.api import parsing
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
+from service.api.scoping import job_in_site, session_in_site
 from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSession, Network
 from service.dispatch import publish_job
 from service.security import Actor, requires
@@ -188,7 +189,8 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
     return accepted
 
 
-@router.get("/sessions/{session_id}", summary="A session's metadata")
+@router.get("/sessions/{session_id}", dependencies=[Depends(session_in_site)],
+            summary="A session's metadata")
 def get_session(session_id: str, db: Session = Depends(db_session),
                 actor: Actor = Depends(requires("read"))) -> dict:
     s = visible_session(db, session_id, actor.site)
@@ -199,7 +201,8 @@ def get_session(session_id: str, db: Session = Depends(db_session),
             "links": {"raw": f"/v1/sessions/{s.id}/raw"}}
 
 
-@router.get("/sessions/{session_id}/raw", summary="The upload exactly as received")
+@router.get("/sessions/{session_id}/raw", dependencies=[Depends(session_in_site)],
+            summary="The upload exactly as received")
 def get_session_raw(session_id: str, db: Session = Depends(db_session),
                     actor: Actor = Depends(requires("read"))) -> Response:
     visible_session(db, session_id, actor.site)
@@ -237,7 +240,8 @@ def list_jobs(network_id: str | None = Query(None, max_length=64),
     return JobList(items=jobs_out(db, rows), next_cursor=nxt)
 
 
-@router.get("/jobs/{job_id}", response_model=JobOut, summary="A job's state")
+@router.get("/jobs/{job_id}", response_model=JobOut,
+            dependencies=[Depends(job_in_site)], summary="A job's state")
 def get_job(job_id: str, response: Response, db: Session = Depends(db_session),
             actor: Actor = Depends(requires("read"))) -> JobOut:
     out = jobs_out(db, [visible_job(db, job_id, actor.site)])[0]
@@ -247,6 +251,7 @@ def get_job(job_id: str, response: Response, db: Session = Depends(db_session),
 
 
 @router.get("/jobs/{job_id}/result", response_model=JobResultOut,
+            dependencies=[Depends(job_in_site)],
             summary="A succeeded job's result (409 while it is not finished)")
 def get_job_result(job_id: str, request: Request, db: Session = Depends(db_session),
                    actor: Actor = Depends(requires("read"))):

@@ -9,6 +9,7 @@ from sqlalchemy.orm import Session
 
 from schemas.networks import NetworkCreate, NetworkList, NetworkOut, Tolerances
 from service.api.deps import db_session
+from service.api.scoping import network_in_site
 from service.security import Actor, requires
 from service.usecases import networks as uc
 from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
@@ -43,7 +44,8 @@ def list_networks(limit: int = Query(50, ge=1, le=500), cursor: Cursor = None,
                        next_cursor=encode_cursor(rows[-1].id) if len(rows) == limit else None)
 
 
-@router.get("/{network_id}", response_model=NetworkOut, summary="Get a network")
+@router.get("/{network_id}", response_model=NetworkOut, summary="Get a network",
+            dependencies=[Depends(network_in_site)])
 def get_network(network_id: str, db: Session = Depends(db_session),
                 actor: Actor = Depends(requires("read"))) -> NetworkOut:
     return NetworkOut.model_validate(visible_network(db, network_id, actor.site),
@@ -51,10 +53,10 @@ def get_network(network_id: str, db: Session = Depends(db_session),
 
 
 @router.put("/{network_id}/tolerances", response_model=NetworkOut,
+            dependencies=[Depends(network_in_site)],
             summary="Replace the network's QA tolerances (reviewer role)")
 def put_tolerances(network_id: str, body: Tolerances, db: Session = Depends(db_session),
                    actor: Actor = Depends(requires("review"))) -> NetworkOut:
-    visible_network(db, network_id, actor.site)
     net = uc.set_tolerances(db, network_id, body, actor.name)
     db.commit()
     return NetworkOut.model_validate(net, from_attributes=True)

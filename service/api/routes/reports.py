@@ -30,14 +30,13 @@ from schemas.reports import Report
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
 from service.api.routes.versions import VersionNumber
+from service.api.scoping import job_in_site, network_in_site
 from service.db.models import Artifact, CalibrationVersion, Job, JobResult, MeasurementSession
 from service.db.models import Network as NetworkRow
 from service.registry import export
-from service.security import Actor, requires
 from service.settings import get_settings
 from service.usecases import jobs as jobs_uc
 from service.usecases.reports import documents_not_ready
-from service.usecases.scope import visible_job, visible_network
 
 router = APIRouter(tags=["reports"])
 
@@ -232,37 +231,32 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
     return _send(fmt, content, stem, etag=hashlib.sha256(content).hexdigest())
 
 
-@router.get("/jobs/{job_id}/report", responses=_RESPONSES,
+@router.get("/jobs/{job_id}/report", responses=_RESPONSES, dependencies=[Depends(job_in_site)],
             summary="A finished job's QA report (Accept: JSON, HTML or PDF)")
-def get_job_report(job_id: str, request: Request, db: Session = Depends(db_session),
-                   actor: Actor = Depends(requires("read"))):
-    visible_job(db, job_id, actor.site)
+def get_job_report(job_id: str, request: Request, db: Session = Depends(db_session)):
     return _job_report(job_id, negotiate(request.headers.get("accept")), request, db)
 
 
 @router.get("/jobs/{job_id}/report.{fmt}", responses=_RESPONSES,
+            dependencies=[Depends(job_in_site)],
             summary="A finished job's QA report in the named format")
 def get_job_report_as(job_id: str, fmt: Fmt, request: Request,
-                      db: Session = Depends(db_session),
-                      actor: Actor = Depends(requires("read"))):
-    visible_job(db, job_id, actor.site)
+                      db: Session = Depends(db_session)):
     return _job_report(job_id, fmt, request, db)
 
 
 @router.get("/networks/{network_id}/versions/{number}/report", responses=_RESPONSES,
+            dependencies=[Depends(network_in_site)],
             summary="A calibration version's QA report (Accept: JSON, HTML or PDF)")
 def get_version_report(network_id: str, number: VersionNumber, request: Request,
-                       db: Session = Depends(db_session),
-                       actor: Actor = Depends(requires("read"))):
-    visible_network(db, network_id, actor.site)
+                       db: Session = Depends(db_session)):
     return _version_report(network_id, number, negotiate(request.headers.get("accept")),
                            request, db)
 
 
 @router.get("/networks/{network_id}/versions/{number}/report.{fmt}", responses=_RESPONSES,
+            dependencies=[Depends(network_in_site)],
             summary="A calibration version's QA report in the named format")
 def get_version_report_as(network_id: str, number: VersionNumber, fmt: Fmt,
-                          request: Request, db: Session = Depends(db_session),
-                          actor: Actor = Depends(requires("read"))):
-    visible_network(db, network_id, actor.site)
+                          request: Request, db: Session = Depends(db_session)):
     return _version_report(network_id, number, fmt, request, db)

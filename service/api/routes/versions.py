@@ -26,6 +26,7 @@ from schemas.versions import (
     VersionSummary,
 )
 from service.api.deps import db_session
+from service.api.scoping import network_in_site
 from service.db.models import Artifact, CalibrationVersion, Job
 from service.dispatch import request_report_refresh
 from service.registry import export, history, lifecycle
@@ -33,17 +34,9 @@ from service.registry import versions as registry
 from service.security import Actor, requires
 from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
 from service.usecases.reports import report_state
-from service.usecases.scope import visible_network
-
-
-def _visible(network_id: str, db: Session = Depends(db_session),
-             actor: Actor = Depends(requires("read"))) -> None:
-    """Every route here: the network must belong to the caller's site (404 otherwise)."""
-    visible_network(db, network_id, actor.site)
-
 
 router = APIRouter(prefix="/networks/{network_id}", tags=["calibration versions"],
-                   dependencies=[Depends(_visible)])
+                   dependencies=[Depends(network_in_site)])
 
 #: a version number as the database holds it (INTEGER): larger values are not versions
 VersionNumber = Annotated[int, Path(ge=1, le=2**31 - 1, description="Version number")]

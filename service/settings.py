@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     stale_after_s: float = Field(20.0, description="A running job silent this long is reclaimable.")
     requeue_after_s: float = Field(30.0, description="Re-send a job still queued this long.")
     reconcile_every_s: float = Field(5.0, description="Reconciler period, seconds.")
+    max_queued_jobs: int = Field(
+        5000, ge=0, description="Back-pressure: uploads answer 503 queue_full with Retry-After "
+        "while this many jobs are queued (0 = no limit).")
     poll_interval_s: float = Field(0.25, description="Embedded runner idle poll period, seconds.")
 
     reports_pdf: bool = Field(

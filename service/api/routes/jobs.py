@@ -9,7 +9,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from sqlalchemy import and_, or_, select
+from sqlalchemy import and_, func, or_, select
 from sqlalchemy.orm import Session, undefer
 
 from schemas.csv_tables import is_multipart
@@ -18,9 +18,11 @@ from service.api import parsing
 from service.api.deps import db_session
 from service.api.problems import TYPE_BASE, problem
 from service.api.scoping import job_in_site, session_in_site
+from service.db.engine import get_sessionmaker
 from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSession, Network
 from service.dispatch import publish_job
 from service.security import Actor, requires
+from service.settings import get_settings
 from service.usecases import sessions as sessions_uc
 from service.usecases.errors import Unprocessable
 from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
@@ -166,6 +168,8 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
                        type_=TYPE_BASE + "media_type",
                        errors=[{"field": "Content-Type", "reason": "unsupported",
                                 "message": f"got {ctype or 'none'}"}])
+    if (full := _queue_full()) is not None:  # back-pressure before the parsing work
+        return full
     upload, errs = parsing.validate_any(raw, stored_type)  # large bodies: parser process
     if errs is not None:
         return problem(422, "Invalid session", instance=path, errors=errs,
@@ -187,6 +191,25 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
     if not created:
         response.status_code = status.HTTP_200_OK
     return accepted
+
+
+def _queue_full() -> Response | None:
+    """503 ``queue_full`` with Retry-After while more than ``max_queued_jobs`` jobs wait
+    (0 = no limit): the client retries later; nothing is stored."""
+    limit = get_settings().max_queued_jobs
+    if not limit:
+        return None
+    with get_sessionmaker()() as db:
+        waiting = db.execute(select(func.count()).select_from(Job)
+                             .where(Job.status == "queued")).scalar_one()
+    if waiting < limit:
+        return None
+    return problem(503, "Queue full", detail=f"{waiting} jobs are waiting (limit {limit}); "
+                   "retry after the indicated delay", type_=TYPE_BASE + "queue_full",
+                   headers={"Retry-After": str(_RETRY_QUEUE_FULL_S)})
+
+
+_RETRY_QUEUE_FULL_S = 15
 
 
 @router.get("/sessions/{session_id}", dependencies=[Depends(session_in_site)],

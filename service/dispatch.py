@@ -120,6 +120,9 @@ def reconcile_once() -> int:
         from workers.celery_app import get_celery
 
         get_celery().send_task("lvmcal.backfill_version_reports")
+    from service.webhooks.dispatch import reconcile as reconcile_webhooks
+
+    reconcile_webhooks()  # webhook deliveries due (retries, senders that died)
     return sent
 
 

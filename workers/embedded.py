@@ -1,6 +1,7 @@
 """The embedded job runner: polls the jobs table, needs no broker.
 
-Jobs come first; when none waits, the runner renders the documents of succeeded jobs
+Jobs come first; when none waits, the runner sends due webhook deliveries
+(:mod:`service.webhooks`), renders the documents of succeeded jobs
 (:mod:`service.usecases.reports`), then refreshes version reports.
 
 Several runners (processes, machines sharing the database) can poll at once: a job is
@@ -28,6 +29,7 @@ from service.usecases.jobs import (
     execute_job,
 )
 from service.usecases.reports import render_due_reports
+from service.webhooks.delivery import deliver_due
 
 log = logging.getLogger(__name__)
 
@@ -97,11 +99,11 @@ class EmbeddedRunner:
             warm_up()  # one-off rendering costs paid before the first report (bench/README.md)
         while not self.stopping:
             try:
-                # jobs first; documents (HTML / PDF) when no job waits; then version
-                # reports to bring up to their versions' state
+                # jobs first; due webhook deliveries and documents (HTML / PDF) when no
+                # job waits; then version reports to bring up to their versions' state
                 if self.role != "reports" and self.run_once():
                     continue
-                if self.role != "jobs" and (render_due_reports()
+                if self.role != "jobs" and (deliver_due(self.name, 1) or render_due_reports()
                                             or backfill_version_reports()):
                     continue
                 time.sleep(idle)

@@ -44,3 +44,11 @@ def render_job_report(job_id: str | None = None) -> str:
 def backfill_reports() -> int:
     """Render the reports of versions whose worker died before rendering them."""
     return backfill_version_reports()
+
+
+@app.task(name="lvmcal.deliver_webhooks", acks_late=True)
+def deliver_webhooks() -> int:
+    """Send the due webhook deliveries (claimed one by one; duplicates find none due)."""
+    from service.webhooks.delivery import deliver_due
+
+    return deliver_due(worker_name())

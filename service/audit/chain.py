@@ -85,6 +85,9 @@ def append_event(
     head.seq = ev.seq
     head.hash = ev.hash
     db.flush()
+    from service.webhooks.events import on_audit_event
+
+    on_audit_event(db, ev)  # webhook deliveries commit with the event (service.webhooks)
     return ev
 
 

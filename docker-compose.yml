@@ -1,5 +1,9 @@
 # Distributed deployment: API, scalable Celery workers, PostgreSQL, Redis, a migration step.
+#   docker compose run --rm migrate
+#   docker compose run --rm api lvmcal keys create --site plant-1 --name admin --role admin
+#       (prints the first admin key once; the API refuses to listen on 0.0.0.0 without keys)
 #   docker compose up -d --scale worker=4
+# More keys: POST /v1/keys with the admin key ({"name": "mes-cell-7", "roles": ["submitter"]}).
 # The commands are the same ones the tests use (lvmcal migrate / api, celery ... worker).
 x-app: &app
   build: .

@@ -28,7 +28,7 @@ from __future__ import annotations
 import re
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 
 import structlog
 from fastapi import FastAPI, Request
@@ -40,6 +40,7 @@ from prometheus_client.gc_collector import GCCollector
 from prometheus_client.platform_collector import PlatformCollector
 from prometheus_client.process_collector import ProcessCollector
 from starlette.datastructures import MutableHeaders
+from starlette.routing import Match, Mount, Route
 
 from service.metrics import DatabaseCollector
 
@@ -61,17 +62,22 @@ def request_id_from(value: str | None) -> str:
     return uuid.uuid4().hex
 
 
-def route_template(scope: Mapping) -> str:
+def route_template(scope: Mapping, routes: Iterable = ()) -> str:
     """The path template of the route that handled ``scope``, or ``unmatched``.
 
     FastAPI keeps an included router's route with its path relative to the router and puts
-    the full template in its ``effective_route_context``; routes of the app itself (and
-    older FastAPI versions, which copy included routes) carry it on ``scope["route"]``."""
+    the full template in its ``effective_route_context``; the app's own API routes carry it
+    on ``scope["route"]``. Other routes of the app (``/openapi.json``, the ``/static``
+    mount) leave no trace in the scope: they are matched again against ``routes`` (the
+    app's top-level routes), with the request's original path."""
     ctx = (scope.get("fastapi") or {}).get("effective_route_context")
     path = getattr(ctx, "path_format", None)
     if not path:
         route = scope.get("route")
         path = getattr(route, "path_format", None) or getattr(route, "path", None)
+    if not path:
+        path = next((r.path_format for r in routes if isinstance(r, Route | Mount)
+                     and r.matches(scope)[0] is not Match.NONE), None)
     return path if isinstance(path, str) and path else UNMATCHED
 
 
@@ -96,8 +102,8 @@ class HttpMetrics:
 class RequestObservability:
     """ASGI middleware: request id, access line and request metrics (module docstring)."""
 
-    def __init__(self, app, metrics: HttpMetrics):
-        self.app, self.metrics = app, metrics
+    def __init__(self, app, metrics: HttpMetrics, routes: Callable[[], Iterable] = tuple):
+        self.app, self.metrics, self.routes = app, metrics, routes
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -105,6 +111,9 @@ class RequestObservability:
         raw = next((v for k, v in scope.get("headers") or () if k == b"x-request-id"), None)
         request_id = request_id_from(raw.decode("latin-1") if raw is not None else None)
         tokens = structlog.contextvars.bind_contextvars(request_id=request_id)
+        # what routing may change (a mount moves its prefix into root_path)
+        original = {"type": "http", "method": scope["method"], "path": scope["path"],
+                    "root_path": scope.get("root_path", "")}
         start = time.perf_counter()
         status = 500  # when the app fails before it starts a response
 
@@ -124,6 +133,8 @@ class RequestObservability:
         finally:
             seconds = time.perf_counter() - start
             route = route_template(scope)
+            if route == UNMATCHED:
+                route = route_template(original, self.routes())
             self.metrics.observe(scope["method"], route, status, seconds)
             client = scope.get("client")
             (access_log.error if status >= 500 else access_log.info)(
@@ -151,7 +162,8 @@ def install(app: FastAPI) -> None:
     disable_created_metrics()  # no *_created series beside each counter / histogram
     registry = make_registry()
     app.state.metrics_registry = registry
-    app.add_middleware(RequestObservability, metrics=HttpMetrics(registry))
+    app.add_middleware(RequestObservability, metrics=HttpMetrics(registry),
+                       routes=lambda: app.routes)
 
     @app.get("/metrics", include_in_schema=False)
     async def metrics(request: Request) -> Response:

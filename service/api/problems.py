@@ -69,6 +69,14 @@ def install(app: FastAPI) -> None:
         return problem(exc.status_code, str(exc.detail), instance=request.url.path,
                        headers=getattr(exc, "headers", None))
 
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):
+        """A bug: still a problem document, without the traceback (Starlette re-raises the
+        exception after this response, so the server logs it in full)."""
+        return problem(500, "Internal server error", instance=request.url.path,
+                       detail="an unexpected error; it has been logged",
+                       type_=TYPE_BASE + "internal")
+
 
 class BodySizeLimit:
     """ASGI middleware: refuse bodies above ``max_bytes`` with 413 before the app reads them."""

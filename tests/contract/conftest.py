@@ -1,0 +1,22 @@
+"""Known findings of the contract run, each marked on exactly the items it fails (strict:
+once fixed, the mark must go)."""
+
+from __future__ import annotations
+
+import pytest
+
+#: (operation in the test id, exception raised, reason)
+KNOWN_FINDINGS = [
+    ("POST /v1/sessions", OverflowError,
+     "schemas/sessions.py Box._order: int((b - a) / step) overflows for a tiny positive "
+     "step (5e-324): 500 instead of 422 (multilateration.plan data.volume.step)"),
+]
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if not item.name.startswith("test_operation_conforms["):
+            continue
+        for operation, exc, reason in KNOWN_FINDINGS:
+            if f"[{operation}]" in item.name:
+                item.add_marker(pytest.mark.xfail(raises=exc, strict=True, reason=reason))

@@ -29,7 +29,7 @@ def request_delivery() -> None:
     try:
         from workers.celery_app import get_celery
 
-        get_celery().send_task(TASK_NAME)
+        get_celery().send_task(TASK_NAME, retry=False)
     except Exception:
         log.warning("could not request webhook deliveries; the reconciler will",
                     exc_info=True)
@@ -38,21 +38,19 @@ def request_delivery() -> None:
 def request_delivery_after_commit(db: Session) -> None:
     """Call :func:`request_delivery` once when ``db``'s transaction commits (never if it
     rolls back: the deliveries are gone with it)."""
-    if not get_settings().distributed or db.info.get(_PENDING):
-        return
-    db.info[_PENDING] = True
+    if get_settings().distributed:
+        db.info[_PENDING] = True
 
-    def done(session: Session) -> None:
-        session.info.pop(_PENDING, None)
-        event.remove(session, "after_commit", committed)
-        event.remove(session, "after_rollback", done)
 
-    def committed(session: Session) -> None:
-        done(session)
+@event.listens_for(Session, "after_commit")
+def _committed(session: Session) -> None:
+    if session.info.pop(_PENDING, False):
         request_delivery()
 
-    event.listen(db, "after_commit", committed)
-    event.listen(db, "after_rollback", done)
+
+@event.listens_for(Session, "after_rollback")
+def _rolled_back(session: Session) -> None:
+    session.info.pop(_PENDING, None)
 
 
 def reconcile() -> bool:

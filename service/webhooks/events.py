@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session, undefer
 from schemas.webhooks import EVENT_ADAPTER
 from service.db.models import AuditEvent, CalibrationVersion, Job, utcnow
 from service.db.webhook_models import WebhookDelivery, WebhookSubscription
+from service.webhooks.dispatch import request_delivery_after_commit
 from service.webhooks.settings import webhook_settings
 
 log = logging.getLogger(__name__)
@@ -77,8 +78,6 @@ def enqueue(db: Session, subs: list[WebhookSubscription], event_type: str, key: 
     db.add_all(out)
     db.flush()
     if out:
-        from service.webhooks.dispatch import request_delivery_after_commit
-
         request_delivery_after_commit(db)
     return out
 

@@ -18,17 +18,21 @@ from sqlalchemy import func, select, update
 from standardwebhooks import Webhook
 from standardwebhooks.webhooks import WebhookVerificationError
 
+from service.audit import append_event
 from service.db.engine import unit_of_work
 from service.db.models import utcnow
-from service.db.webhook_models import WebhookDelivery
+from service.db.webhook_models import WebhookDelivery, WebhookSubscription
+from service.registry.versions import create_version
+from service.settings import get_settings
 from service.usecases.jobs import execute_job
-from service.webhooks import delivery
+from service.webhooks import delivery, dispatch
 from service.webhooks.settings import webhook_settings
 from tests.integration.conftest import free_port, wait_for
 from tests.service.test_registry_support import (
     NOMINAL_STATIONS,
     add_version,
     calibration_from,
+    make_network,
     plausible_covariance,
 )
 from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
@@ -328,8 +332,6 @@ def test_drift_flagged_once_for_a_version_whose_station_moved(client, network, r
 
 
 def test_deliveries_commit_with_the_change_and_deletion_cancels_them(client, network):
-    from service.audit import append_event
-
     sub = subscribe(client, network, "http://127.0.0.1:9/unused")
     job_id = _run_job(client, _selfcal_body(network))
     assert {d["status"] for d in deliveries(client, network, sub["id"])} == {"pending"}
@@ -345,3 +347,25 @@ def test_deliveries_commit_with_the_change_and_deletion_cancels_them(client, net
         statuses = set(db.execute(select(WebhookDelivery.status)).scalars())
     assert statuses == {"cancelled"}
     assert delivery.deliver_due("test-sender") == 0
+
+
+def test_a_commit_that_enqueued_asks_the_workers_once_a_rollback_never(env, monkeypatch):
+    calls: list[int] = []
+    monkeypatch.setattr(dispatch, "request_delivery", lambda: calls.append(1))
+    monkeypatch.setenv("LVMCAL_BROKER_URL", "redis://127.0.0.1:1/0")  # distributed, unused
+    get_settings.cache_clear()
+    net = make_network()
+    with unit_of_work() as db:
+        db.add(WebhookSubscription(network_id=net, url="http://127.0.0.1:9/", secret="whsec_x",
+                                   created_by="t"))
+    assert calls == []
+    cov = plausible_covariance(np.random.default_rng(1))
+    add_version(net, calibration_from(NOMINAL_STATIONS, cov))  # version.created: one request
+    assert calls == [1]
+    with pytest.raises(RuntimeError), unit_of_work() as db:
+        create_version(db, network_id=net, job_id="j", calib=calibration_from(
+            NOMINAL_STATIONS, cov), inputs=[], actor="alice")
+        raise RuntimeError("rolled back")
+    with unit_of_work() as db:  # a later commit of the same kind of session asks nothing
+        db.execute(select(1))
+    assert calls == [1]

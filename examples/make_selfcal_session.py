@@ -2,6 +2,8 @@
 
 The paper's nominal 4-station layout, 20 targets uniform in [0,3000]x[0,3000]x[500,3500] mm,
 length noise sigma = 0.001 mm, nominal positions perturbed by up to 200 mm as start values.
+The true stations are already in the 3-2-1 frame (B1 at the origin, B2 on +x, B3 in the xy
+plane), so the calibration comes out in the frame the stations are written in here.
 
     python examples/make_selfcal_session.py cell-7 > session.json
 """
@@ -17,11 +19,21 @@ STATIONS = np.array([[0.0, 0.0, 0.0], [3000.0, 0.0, 0.0], [1500.0, 2598.076, 0.0
                      [1500.0, 866.025, -1224.745]])
 
 
+def true_points(rng: np.random.Generator, m: int = 20) -> np.ndarray:
+    """The home point P_0 (row 0) and m targets, uniform in the paper's box (mm)."""
+    return np.array([0, 0, 500.0]) + np.array([3000, 3000, 3000.0]) * rng.random((m + 1, 3))
+
+
+def relative_lengths(points: np.ndarray, home: np.ndarray) -> np.ndarray:
+    """l_ij = |P_j - B_i| - |P_0 - B_i| (DESIGN.md section 1), rows = points."""
+    d = np.linalg.norm(points[:, None] - STATIONS[None], axis=2)
+    return d - np.linalg.norm(home - STATIONS, axis=1)[None]
+
+
 def main(network_id: str, seed: int = 0, m: int = 20, sigma: float = 0.001) -> dict:
     rng = np.random.default_rng(seed)
-    pts = np.array([0, 0, 500.0]) + np.array([3000, 3000, 3000.0]) * rng.random((m + 1, 3))
-    d = np.linalg.norm(pts[:, None] - STATIONS[None], axis=2)
-    lengths = d[1:] - d[0] + rng.normal(0, sigma, (m, 4))
+    pts = true_points(rng, m)
+    lengths = relative_lengths(pts[1:], pts[0]) + rng.normal(0, sigma, (m, 4))
     start = STATIONS + rng.uniform(-200, 200, STATIONS.shape)
     return {
         "network_id": network_id, "kind": "multilateration.selfcal",

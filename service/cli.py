@@ -7,12 +7,21 @@
     lvmcal audit-verify     verify the audit hash chain, print its head
     lvmcal replay NETWORK   recompute every calibration version from its stored session
     lvmcal submit FILE      upload a session JSON, wait, print the result summary and the
-                            QA verdict; exit 1 if the job failed or its verdict is FAIL
+                            QA verdict; exit 1 if refused, the job failed or its verdict is
+                            FAIL, 2 if the service cannot be reached
+    lvmcal keys create      make an API key (the first admin key of a deployment); list,
+                            revoke (on the server: straight in the database)
+
+The client commands find the service at --url, else $LVMCAL_URL, else the ``url`` of the
+config file ($LVMCAL_CONFIG, default ~/.config/lvmcal/config.toml), else
+http://127.0.0.1:8000; the API key is $LVMCAL_API_KEY (or $LVMCAL_TOKEN), else the config
+file's ``key``.
 """
 
 from __future__ import annotations
 
 import argparse
+import getpass
 import json
 import logging
 import os
@@ -20,9 +29,13 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
+from collections.abc import Mapping
+from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_URL = "http://127.0.0.1:8000"
 
 
 def migrate() -> None:
@@ -44,8 +57,31 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
         pass
 
 
+def _allow_open(args) -> bool:
+    return bool(getattr(args, "allow_open", False)) or os.environ.get(
+        "LVMCAL_ALLOW_OPEN", "").strip().lower() in ("1", "true", "yes")
+
+
+def _bind_refused(args) -> bool:
+    """Print why the server must not start and return True (see service.keys)."""
+    from service.db.engine import unit_of_work
+    from service.keys import open_bind_refusal
+
+    try:
+        with unit_of_work() as db:
+            why = open_bind_refusal(db, args.host, _allow_open(args))
+    except Exception as exc:  # e.g. a database that was never migrated
+        why = (f"cannot read the API keys ({type(exc).__name__}: "
+               f"{' '.join(str(exc).split())[:200]}); run 'lvmcal migrate' first")
+    if why:
+        print(f"lvmcal {args.cmd}: {why}", file=sys.stderr)
+    return why is not None
+
+
 def _serve(args) -> int:
     migrate()
+    if _bind_refused(args):
+        return 2
     # uvicorn restores this handler and re-raises SIGTERM after its graceful shutdown:
     # turning it into SystemExit lets the finally block below stop the workers.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
@@ -68,7 +104,7 @@ def _serve(args) -> int:
         workers = [subprocess.Popen(cmd, preexec_fn=_die_with_parent)
                    for cmd in [*jobs_cmds, reports_cmd]]
     try:
-        return _api(args)
+        return _run_api(args)
     finally:
         for w in workers:
             w.terminate()
@@ -80,6 +116,12 @@ def _serve(args) -> int:
 
 
 def _api(args) -> int:
+    if _bind_refused(args):
+        return 2
+    return _run_api(args)
+
+
+def _run_api(args) -> int:
     import uvicorn
 
     uvicorn.run("service.api.app:create_app", factory=True, host=args.host, port=args.port,
@@ -121,54 +163,102 @@ def _replay(args) -> int:
                              for r in rows) else 1
 
 
-def _submit(args) -> int:
-    import httpx
+class ConfigError(Exception):
+    """The client configuration cannot be used (one line)."""
 
-    headers = {"Content-Type": "application/json"}
-    if token := os.environ.get("LVMCAL_TOKEN"):
-        headers["Authorization"] = f"Bearer {token}"
+
+def config_path(env: Mapping[str, str] = os.environ) -> tuple[Path, bool]:
+    """(path of the client config file, whether it was named explicitly)."""
+    if env.get("LVMCAL_CONFIG"):
+        return Path(env["LVMCAL_CONFIG"]).expanduser(), True
+    base = Path(env.get("XDG_CONFIG_HOME") or Path.home() / ".config")
+    return base / "lvmcal" / "config.toml", False
+
+
+def client_settings(url: str | None = None, env: Mapping[str, str] = os.environ
+                    ) -> tuple[str, str | None]:
+    """(service URL, API key or None): --url, $LVMCAL_URL, the config file's ``url``, the
+    default; $LVMCAL_API_KEY, $LVMCAL_TOKEN, the config file's ``key``."""
+    path, explicit = config_path(env)
+    config: dict = {}
+    if explicit or path.is_file():
+        try:
+            config = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ConfigError(f"cannot read the config file {path}: {exc.strerror}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {path} is not TOML: {exc}") from None
+        unknown = sorted(set(config) - {"url", "key"})
+        if unknown or not all(isinstance(v, str) for v in config.values()):
+            raise ConfigError(f"config file {path}: only the strings 'url' and 'key' are "
+                              f"known (got {', '.join(sorted(config))})")
+    url = url or env.get("LVMCAL_URL") or config.get("url") or DEFAULT_URL
+    key = env.get("LVMCAL_API_KEY") or env.get("LVMCAL_TOKEN") or config.get("key")
+    return url, key or None
+
+
+def _submit(args) -> int:
+    from service.client import LvmcalClient, ServiceUnreachable
+
     try:
-        body = Path(args.file).read_bytes()
-    except OSError as exc:
-        print(f"lvmcal submit: cannot read {args.file}: {exc.strerror}", file=sys.stderr)
+        url, key = client_settings(args.url)
+    except ConfigError as exc:
+        print(f"lvmcal submit: {exc}", file=sys.stderr)
         return 2
     try:
-        with httpx.Client(base_url=args.url, headers=headers, timeout=60) as client:
-            return submit(client, body, timeout=args.timeout)
-    except httpx.HTTPError as exc:
-        print(f"lvmcal submit: cannot reach the service at {args.url} ({exc.__class__.__name__}:"
-              f" {exc}); is it running (scripts/serve)? the port is set with --url",
-              file=sys.stderr)
+        body = Path(args.file).read_bytes()
+        tables = {}
+        for spec in args.table or ():
+            name, _, csv = spec.partition("=")
+            tables[name.strip()] = Path(csv).read_bytes()
+    except OSError as exc:
+        print(f"lvmcal submit: cannot read {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
+    try:
+        with LvmcalClient(url, key=key, timeout=60) as api:
+            return submit(api, body, timeout=args.timeout, tables=tables)
+    except ServiceUnreachable as exc:
+        print(f"lvmcal submit: {exc}; is it running (scripts/serve)? the URL is set with "
+              "--url, LVMCAL_URL or the config file", file=sys.stderr)
         return 2
 
 
 def submit(client, body: bytes, *, timeout: float = 300, pause=time.sleep,
-           out=None, err=None) -> int:
-    """Upload ``body``, wait for its job, print the result summary (stdout, JSON) and the QA
-    verdict with the failed checks (stderr). Exit code: 0 = succeeded and PASS; 1 = upload
-    refused, job failed or not finished in time, or QA verdict FAIL."""
+           out=None, err=None, tables: Mapping[str, bytes] | None = None) -> int:
+    """Upload ``body`` (with CSV ``tables``: multipart), wait for its job, print the result
+    summary (stdout, JSON) and the QA verdict with the failed checks (stderr). ``client``:
+    an :class:`~service.client.LvmcalClient`, or an httpx-like client it wraps.
+
+    Exit code: 0 = succeeded and PASS; 1 = upload refused (one line: the problem), job
+    failed or not finished in time, QA verdict FAIL, or any other HTTP error. Raises
+    :class:`~service.client.ServiceUnreachable` when no answer comes."""
+    from service.client import ApiError, LvmcalClient
+
     out, err = out or sys.stdout, err or sys.stderr
-    r = client.post("/v1/sessions", content=body, headers={"Content-Type": "application/json"})
-    if r.status_code >= 400:
-        print(json.dumps(r.json(), indent=2), file=err)
+    api = client if isinstance(client, LvmcalClient) else LvmcalClient(http=client)
+    try:
+        job = api.upload_session(body, tables=tables or None)["job"]
+    except ApiError as exc:
+        print(f"lvmcal submit: upload refused: {exc}", file=err)
         return 1
-    job = r.json()["job"]
-    print(f"job {job['id']} queued", file=err)
-    deadline = time.monotonic() + timeout
-    while job["status"] in ("queued", "running") and time.monotonic() < deadline:
-        pause(0.5)
-        job = client.get(f"/v1/jobs/{job['id']}").json()
-    if job["status"] in ("queued", "running"):
-        print(json.dumps(job, indent=2), file=out)
-        print(f"job {job['id']} still {job['status']} after {timeout:g} s", file=err)
+    try:
+        print(f"job {job['id']} queued", file=err)
+        job = api.wait_for_job(job["id"], timeout=timeout, pause=pause)
+        if job["status"] in ("queued", "running"):
+            print(json.dumps(job, indent=2), file=out)
+            print(f"job {job['id']} still {job['status']} after {timeout:g} s", file=err)
+            return 1
+        if job["status"] == "succeeded":
+            print(json.dumps(api.get_job_result(job["id"])["summary"], indent=2), file=out)
+        else:
+            print(json.dumps(job, indent=2), file=out)
+        try:
+            report = api.get_job_report(job["id"])
+        except ApiError:
+            report = None
+    except ApiError as exc:
+        print(f"lvmcal submit: {exc}", file=err)
         return 1
-    if job["status"] == "succeeded":
-        res = client.get(f"/v1/jobs/{job['id']}/result").json()
-        print(json.dumps(res["summary"], indent=2), file=out)
-    else:
-        print(json.dumps(job, indent=2), file=out)
-    rep = client.get(f"/v1/jobs/{job['id']}/report.json")
-    report = rep.json() if rep.status_code == 200 else None
     status = (report or {}).get("verdict", {}).get("status") or job.get("qa_verdict")
     _print_verdict(job, report, err)
     return 0 if job["status"] == "succeeded" and status == "pass" else 1
@@ -196,6 +286,62 @@ def _print_verdict(job: dict, report: dict | None, err) -> None:
     print(f"report: /v1/jobs/{job['id']}/report.html", file=err)
 
 
+def _keys(args) -> int:
+    """lvmcal keys create | list | revoke: straight in the database (the server's shell)."""
+    from service.db.engine import unit_of_work
+    from service.keys import create_key, list_keys, revoke_key
+    from service.usecases.errors import UseCaseError
+
+    migrate()
+    me = _local_user()
+    try:
+        with unit_of_work() as db:
+            if args.keys_cmd == "create":
+                row, key = create_key(db, site=args.site, name=args.name, roles=args.role,
+                                      created_by=me, expires_at=args.expires)
+                lines = [_key_line(row)]
+            elif args.keys_cmd == "list":
+                key, lines = None, [_key_line(r) for r in list_keys(db, args.site)]
+            else:
+                key, lines = None, [_key_line(revoke_key(db, args.key_id, by=me))]
+    except UseCaseError as exc:
+        print(f"lvmcal keys {args.keys_cmd}: {exc.detail}", file=sys.stderr)
+        return 1
+    if key is not None:  # only after the commit
+        print(key)
+        print(f"created {lines[0]}", file=sys.stderr)
+        print("store this key now: it cannot be shown again (only its SHA-256 is kept)",
+              file=sys.stderr)
+    elif args.keys_cmd == "revoke":
+        print(f"revoked {lines[0]}")
+    else:
+        print("\n".join(lines) if lines else "no API keys", file=sys.stdout)
+    return 0
+
+
+def _local_user() -> str:
+    try:
+        return f"cli:{getpass.getuser()}"
+    except Exception:  # no login name (some containers)
+        return "cli"
+
+
+def _key_line(row) -> str:
+    state = ("revoked " + row.revoked_at.isoformat(timespec="seconds")) if row.revoked_at \
+        else ("expires " + row.expires_at.isoformat(timespec="seconds")) if row.expires_at \
+        else "no expiry"
+    return (f"{row.id}  site={row.site_id}  name={row.name!r}  roles={','.join(row.roles)}  "
+            f"{state}")
+
+
+def _iso_time(text: str) -> datetime:
+    try:
+        return datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an ISO 8601 time (e.g. 2027-06-30T00:00:00Z)") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``lvmcal`` command line (also checked against docker-compose.yml by a test)."""
     p = argparse.ArgumentParser(prog="lvmcal", description=__doc__,
@@ -203,8 +349,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     for name in ("serve", "api"):
         sp = sub.add_parser(name)
-        sp.add_argument("--host", default="127.0.0.1")
+        sp.add_argument("--host", default="127.0.0.1",
+                        help="address to bind (default %(default)s); a non-loopback address "
+                        "needs API keys (lvmcal keys create) or --allow-open")
         sp.add_argument("--port", type=int, default=8000)
+        sp.add_argument("--allow-open", action="store_true",
+                        help="serve a non-loopback address in open development mode (no "
+                        "keys: X-Actor / X-Roles are trusted); also LVMCAL_ALLOW_OPEN=1")
         if name == "serve":
             sp.add_argument("--workers", type=int, default=1)
             sp.add_argument("--no-worker", action="store_true")
@@ -222,11 +373,30 @@ def build_parser() -> argparse.ArgumentParser:
                         "summary and the QA verdict (exit 1 on a failed job or FAIL, 2 when "
                         "the service cannot be reached)")
     sp.add_argument("file", help="the session (JSON)")
-    sp.add_argument("--url", default="http://127.0.0.1:8000",
-                    help="base URL of the service (default %(default)s; scripts/serve "
-                    "--port changes the port); LVMCAL_TOKEN is sent as a bearer token")
+    sp.add_argument("--url", default=None,
+                    help="base URL of the service (default: $LVMCAL_URL, else the config "
+                    f"file's url, else {DEFAULT_URL}; scripts/serve --port changes the "
+                    "port); the API key is $LVMCAL_API_KEY (or $LVMCAL_TOKEN) or the config "
+                    "file's key")
+    sp.add_argument("--table", action="append", metavar="NAME=CSV",
+                    help="send a CSV table part (lengths, absolute, angles) with the "
+                    "session: multipart/form-data (repeatable)")
     sp.add_argument("--timeout", type=float, default=300,
                     help="seconds to wait for the job to finish (default %(default)s)")
+    sp = sub.add_parser("keys", help="API keys: create (prints the key once), list, revoke")
+    keys = sp.add_subparsers(dest="keys_cmd", required=True)
+    kp = keys.add_parser("create", help="make an API key; its secret is printed only now")
+    kp.add_argument("--site", required=True, help="the site whose networks the key sees")
+    kp.add_argument("--name", required=True, help="the actor the key acts as")
+    kp.add_argument("--role", action="append", required=True,
+                    choices=("submitter", "reviewer", "auditor", "admin"),
+                    help="a role of the key (repeatable)")
+    kp.add_argument("--expires", type=_iso_time, metavar="ISO8601",
+                    help="expiry with its UTC offset, e.g. 2027-06-30T00:00:00Z")
+    kp = keys.add_parser("list", help="keys (never the keys themselves), oldest first")
+    kp.add_argument("--site", help="only this site's keys")
+    kp = keys.add_parser("revoke", help="revoke a key at once (idempotent)")
+    kp.add_argument("key_id", help="the key's id (lvmcal keys list)")
     return p
 
 
@@ -238,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         migrate()
         return 0
     return {"serve": _serve, "api": _api, "worker": _worker, "audit-verify": _audit_verify,
-            "replay": _replay, "submit": _submit}[args.cmd](args)
+            "replay": _replay, "submit": _submit, "keys": _keys}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -158,7 +158,7 @@ def test_a_site_sees_nothing_of_another_site(keyed):
                        ).status_code == 201
     job = _selfcal_job(client, keys["admin"], "cell-a")
     assert job["created_version"]["number"] == 1
-    key_id = keys["admin"].split("_")[1]
+    key_id = keys["alice"].split("_")[1]  # (the loop below revokes it, as A may)
     ids = {"network_id": "cell-a", "number": "1", "fmt": "json", "job_id": job["id"],
            "session_id": job["session_id"], "key_id": key_id}
     b = _auth(keys["other_site"])
@@ -189,8 +189,8 @@ def test_a_site_sees_nothing_of_another_site(keyed):
     assert r.status_code == 409 and "plant-a" not in r.text
     events = client.get("/v1/audit/events", params={"limit": 1000}, headers=b).json()
     assert [e for e in events["items"] if e["network_id"] == "cell-a"] == []
-    assert client.get("/v1/audit/events", params={"network_id": "cell-a"}, headers=a
-                      ).json()["items"]
+    r = client.get("/v1/audit/events", params={"network_id": "cell-a"}, headers=a)
+    assert r.status_code == 200 and r.json()["items"], r.text
 
 
 def test_keys_are_hashed_at_rest_revocable_and_expire(keyed):

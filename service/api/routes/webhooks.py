@@ -23,6 +23,7 @@ from schemas.webhooks import (
     WebhookOut,
 )
 from service.api.deps import db_session
+from service.api.scoping import network_in_site
 from service.db.webhook_models import WebhookAttempt, WebhookDelivery, WebhookSubscription
 from service.security import Actor, requires
 from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
@@ -30,7 +31,9 @@ from service.usecases.scope import visible_network
 from service.webhooks import subscriptions as subs
 from service.webhooks.delivery import redeliver
 
-router = APIRouter(prefix="/networks/{network_id}/webhooks", tags=["webhooks"])
+# the network must be of the caller's site before anything else (404, whatever the body)
+router = APIRouter(prefix="/networks/{network_id}/webhooks", tags=["webhooks"],
+                   dependencies=[Depends(network_in_site)])
 _ERRORS = {404: {"description": "Unknown network (or another site's), webhook or delivery"}}
 
 

@@ -101,8 +101,10 @@ def test_readme_walkthrough_runs_as_written(live_env, tmp_path):
     assert RECEIVER_PORT in script and " 8900 " in script
     script = script.replace(RECEIVER_PORT, f"127.0.0.1:{receiver}")
     script = script.replace("webhook_receiver.py 8900 ", f"webhook_receiver.py {receiver} ")
-    for f in ("/tmp/v1.pdf", "/tmp/job.pdf", "/tmp/events.log"):
-        Path(f).unlink(missing_ok=True)
+    # the README's /tmp files in this test's own directory (others may run it meanwhile)
+    files = tmp_path / "tmp"
+    files.mkdir()
+    script = script.replace("/tmp/", f"{files}/")
     env = {k: v for k, v in os.environ.items()
            if k not in ("LVMCAL_URL", "LVMCAL_API_KEY", "LVMCAL_TOKEN")}
     (tmp_path / "config.toml").write_text("")  # not the developer's ~/.config/lvmcal
@@ -117,7 +119,7 @@ def test_readme_walkthrough_runs_as_written(live_env, tmp_path):
         both = out + err
         assert run.returncode == 0, both[-4000:]
         with httpx.Client(base_url=base, timeout=30) as c:
-            _check_outcomes(c, out, err)
+            _check_outcomes(c, out, err, files)
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -127,7 +129,7 @@ def test_readme_walkthrough_runs_as_written(live_env, tmp_path):
         sys.stderr.write((tmp_path / "serve.log").read_text(errors="replace")[-3000:])
 
 
-def _check_outcomes(c: httpx.Client, out: str, err: str) -> None:
+def _check_outcomes(c: httpx.Client, out: str, err: str, files: Path) -> None:
     """What the README says the reader sees."""
     tail = (out + err)[-3000:]
     h = _key(SITE, ["auditor"])
@@ -156,8 +158,8 @@ def _check_outcomes(c: httpx.Client, out: str, err: str) -> None:
     v1 = c.get("/v1/networks/cell-7/versions/1", headers=h).json()
     assert v1["status"] == "active" and v1["qa_verdict"] == "pass", v1
     assert v1["reviewed_by"] == "rita", v1
-    assert open("/tmp/v1.pdf", "rb").read(5) == b"%PDF-"
-    assert open("/tmp/job.pdf", "rb").read(5) == b"%PDF-"
+    assert (files / "v1.pdf").read_bytes()[:5] == b"%PDF-"
+    assert (files / "job.pdf").read_bytes()[:5] == b"%PDF-"
 
     # measurement with the active version: PASS, 24 of 24, version 1, E_n 0.93
     (measure, csv_measure) = jobs["multilateration.measure"]
@@ -251,7 +253,7 @@ def _check_outcomes(c: httpx.Client, out: str, err: str) -> None:
     verify = c.get("/v1/audit/verify", headers=h).json()
     assert verify["valid"] is True, verify
     assert re.search(r'"valid": ?true', out), tail
-    got = [json.loads(line) for line in open("/tmp/events.log")]
+    got = [json.loads(line) for line in (files / "events.log").open()]
     cell7 = [(e["type"], e["subject"]) for e in got if e["network"] == "cell-7"]
     cell7_jobs = {j["id"] for kind in jobs.values() for j in kind}
     assert sorted(cell7) == sorted([("job.succeeded", j) for j in cell7_jobs] + [

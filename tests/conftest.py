@@ -21,7 +21,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PG_URL = os.environ.get("LVMCAL_TEST_DATABASE_URL")
 BROKER_URL = os.environ.get("LVMCAL_TEST_BROKER_URL")
 _TABLES = ("artifacts", "results", "jobs", "calibration_versions", "sessions", "audit_events",
-           "networks")
+           "networks", "api_keys", "webhook_attempts", "webhook_deliveries",
+           "webhook_subscriptions")
 
 
 def alembic_upgrade(url: str) -> None:
@@ -62,7 +63,8 @@ def env(tmp_path, monkeypatch, pg_database) -> dict[str, str]:
     if pg_database:
         values["LVMCAL_DATABASE_URL"] = pg_database
         eng = create_engine(pg_database)
-        with eng.begin() as c:
+        with eng.begin() as c:  # around the guards of migration 0008 (superuser, tests only)
+            c.execute(text("SET LOCAL session_replication_role = replica"))
             c.execute(text("TRUNCATE " + ", ".join(_TABLES) + " CASCADE"))
             c.execute(text("UPDATE audit_head SET seq = 0, hash = :g"), {"g": "0" * 64})
         eng.dispose()

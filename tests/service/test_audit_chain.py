@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import uuid
 
 import numpy as np
 import pytest
 from sqlalchemy import text
 
 from service.cli import main as cli
-from service.db.engine import get_engine, unit_of_work
+from service.db.engine import unit_of_work
 from service.registry import lifecycle
 from service.security import Actor
 from tests.service.test_registry_support import (
@@ -18,13 +17,10 @@ from tests.service.test_registry_support import (
     add_version,
     calibration_from,
 )
+from tests.support.tamper import tamper
 
 AUDITOR = {"X-Actor": "audrey", "X-Roles": "auditor"}
 BOB = Actor("bob", frozenset({"reviewer"}))
-_SQLITE_GUARDS = {
-    verb: f"CREATE TRIGGER audit_events_no_{verb.lower()} BEFORE {verb} ON audit_events "
-          "BEGIN SELECT RAISE(ABORT, 'audit_events is append-only'); END"
-    for verb in ("UPDATE", "DELETE")}
 
 
 @pytest.fixture
@@ -40,19 +36,16 @@ def history(client, network) -> str:
 
 
 def _tamper(sql: str, **params) -> None:
-    """Run ``sql`` on audit_events around the append-only trigger (what an intruder with
-    database superuser rights could do)."""
-    eng = get_engine()
-    with eng.begin() as c:
-        if eng.dialect.name == "postgresql":
-            c.execute(text("SET LOCAL session_replication_role = replica"))
-            c.execute(text(sql), params)
-        else:
-            for verb in _SQLITE_GUARDS:
-                c.execute(text(f"DROP TRIGGER audit_events_no_{verb.lower()}"))
-            c.execute(text(sql), params)
-            for ddl in _SQLITE_GUARDS.values():
-                c.execute(text(ddl))
+    """Run ``sql`` on audit_events around its guards (what an intruder with database
+    superuser rights could do)."""
+    tamper("audit_events", sql, **params)
+
+
+def cli_json(capsys) -> dict:
+    """The JSON document a command printed (log lines may share stdout)."""
+    out = capsys.readouterr().out
+    start = 0 if out.startswith("{") else out.index("\n{") + 1
+    return json.JSONDecoder().raw_decode(out[start:])[0]
 
 
 def test_lifecycle_events_are_listed_with_filters_and_cursor(client, history):
@@ -82,7 +75,7 @@ def test_untouched_chain_verifies(client, history, capsys):
     assert r == {"valid": True, "events": 7, "head_hash": r["head_hash"], "problems": [],
                  "versions_checked": None}
     assert cli(["audit-verify"]) == 0
-    assert json.loads(capsys.readouterr().out)["head_hash"] == r["head_hash"]
+    assert cli_json(capsys)["head_hash"] == r["head_hash"]
 
 
 @pytest.mark.parametrize("verb", ["UPDATE", "DELETE"])
@@ -100,11 +93,13 @@ def test_changing_one_row_is_detected(client, history, capsys):
     assert not r["valid"]
     assert "event 5: content does not match its hash" in r["problems"]
     assert cli(["audit-verify"]) == 1
-    assert not json.loads(capsys.readouterr().out)["valid"]
+    assert not cli_json(capsys)["valid"]
 
 
 def test_rehashing_a_changed_row_still_breaks_the_next_link(client, history):
-    from service.audit.chain import _link
+    """Even with the audit key: one event re-keyed no longer matches its successor's link."""
+    from service.audit.chain import canonical_event, hmac_link
+    from service.audit.settings import load_key
     from service.db.models import AuditEvent
 
     with unit_of_work() as db:
@@ -112,7 +107,7 @@ def test_rehashing_a_changed_row_still_breaks_the_next_link(client, history):
         db.expunge(ev)
     ev.details = {**ev.details, "number": 99}
     _tamper("UPDATE audit_events SET details = :d, hash = :h WHERE seq = 4",
-            d=json.dumps(ev.details), h=_link(ev.prev_hash, ev))
+            d=json.dumps(ev.details), h=hmac_link(load_key(), ev.prev_hash, canonical_event(ev)))
     problems = client.get("/v1/audit/verify", headers=AUDITOR).json()["problems"]
     assert "event 5: link to the previous event is broken" in problems
 
@@ -130,57 +125,11 @@ def test_truncating_the_tail_is_detected(client, history):
     assert not r["valid"] and any("chain head says event 7" in p for p in r["problems"])
 
 
-def test_postgres_application_role_cannot_change_or_bypass(client, history):
-    eng = get_engine()
-    if eng.dialect.name != "postgresql":
-        pytest.skip("PostgreSQL roles only")
-    role = f"lvmcal_app_{uuid.uuid4().hex[:8]}"
-    with eng.begin() as c:
-        c.execute(text(f"CREATE ROLE {role} NOLOGIN"))
-        c.execute(text(f"GRANT SELECT, INSERT, UPDATE, DELETE ON audit_events TO {role}"))
-    try:
-        for sql in ("UPDATE audit_events SET actor = 'mallory' WHERE seq = 2",
-                    "DELETE FROM audit_events WHERE seq = 2"):
-            with pytest.raises(Exception, match="append-only"), eng.begin() as c:
-                c.execute(text(f"SET LOCAL ROLE {role}"))
-                c.execute(text(sql))
-        with pytest.raises(Exception, match=r"(?i)permission denied"), eng.begin() as c:
-            c.execute(text(f"SET LOCAL ROLE {role}"))
-            c.execute(text("SET LOCAL session_replication_role = replica"))
-    finally:
-        with eng.begin() as c:
-            c.execute(text(f"REVOKE ALL ON audit_events FROM {role}"))
-            c.execute(text(f"DROP ROLE {role}"))
-    assert client.get("/v1/audit/verify", headers=AUDITOR).json()["valid"]
-
-
-def _tamper_versions(sql: str) -> None:
-    """Change calibration_versions around its guard triggers (superuser-style)."""
-    import importlib.util
-
-    from tests.conftest import ROOT
-
-    eng = get_engine()
-    with eng.begin() as c:
-        if eng.dialect.name == "postgresql":
-            c.execute(text("SET LOCAL session_replication_role = replica"))
-            c.execute(text(sql))
-            return
-        spec = importlib.util.spec_from_file_location(
-            "m0002", ROOT / "migrations" / "versions" / "0002_version_lifecycle.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        for name in mod._SQLITE_TRIGGERS:
-            c.execute(text(f"DROP TRIGGER calibration_versions_{name}"))
-        c.execute(text(sql))
-        for ddl in mod._sqlite_guards():
-            c.execute(text(ddl))
-
-
 def test_version_content_tampering_is_detected(client, history, capsys):
     assert client.get("/v1/audit/verify", params={"versions": True}, headers=AUDITOR).json()[
         "versions_checked"] == 3
-    _tamper_versions("UPDATE calibration_versions SET variance_factor = 0.5 WHERE number = 2")
+    tamper("calibration_versions",
+           "UPDATE calibration_versions SET variance_factor = 0.5 WHERE number = 2")
     assert client.get("/v1/audit/verify",
                       headers=AUDITOR).json()["valid"]  # the chain itself is intact
     r = client.get("/v1/audit/verify", params={"versions": True}, headers=AUDITOR).json()

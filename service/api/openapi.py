@@ -111,7 +111,8 @@ _READINESS = {"type": "object", "required": ["status", "checks"], "properties": 
                               "<exception class>"}}}
 _ACCEPTED = {"$ref": "#/components/schemas/SessionAccepted"}
 
-#: per-operation facts the route signatures do not show (merged into the operation)
+#: per-operation facts the route signatures do not show (filled in where the route's own
+#: ``responses`` say nothing)
 OPERATION_PATCHES: dict[str, dict[str, Any]] = {
     "liveness": {"responses": {"200": {"description": "The process answers", "content": {
         "application/json": {"schema": {"type": "object", "required": ["status"],
@@ -131,6 +132,8 @@ OPERATION_PATCHES: dict[str, dict[str, Any]] = {
                                "the original session and job (nothing new is queued)",
                 "content": {"application/json": {"schema": _ACCEPTED}},
                 "headers": {"Location": HEADERS["Location"]}},
+        "409": {"description": "These bytes were uploaded before for this network (reason "
+                               "`duplicate_session`; the problem names the session and job)"},
         "413": {"description": GENERIC_ERRORS[413]},
         "415": {"description": "Neither application/json nor multipart/form-data (reason "
                                "`unsupported`)"},
@@ -191,11 +194,14 @@ def _has_inputs(route: Any) -> bool:
                or d.body_params for d in _dependants(route.dependant))
 
 
-def _merge(into: dict, patch: dict) -> None:
+def _fill(into: dict, patch: dict) -> None:
+    """Put ``patch`` into ``into`` where the route says nothing (or only FastAPI's defaults:
+    an empty schema, 'Successful Response'): what a route declares wins."""
     for key, value in patch.items():
-        if isinstance(value, dict) and isinstance(into.get(key), dict):
-            _merge(into[key], value)
-        else:
+        have = into.get(key)
+        if isinstance(value, dict) and isinstance(have, dict) and have:
+            _fill(have, value)
+        elif have is None or have == {} or have in _FASTAPI_DEFAULTS:
             into[key] = copy.deepcopy(value)
 
 
@@ -219,7 +225,7 @@ def _permission_text(permissions: set[str]) -> str:
 
 def _complete_operation(op: dict, route: Any) -> None:
     responses: dict[str, dict] = op.setdefault("responses", {})
-    _merge(op, OPERATION_PATCHES.get(op.get("operationId", ""), {}))
+    _fill(op, OPERATION_PATCHES.get(op.get("operationId", ""), {}))
     wanted: set[int] = set()
     if _authenticated(route):
         wanted |= {401, 403}

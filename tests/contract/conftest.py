@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import pytest
 
-#: (operation in the test id, exception raised, reason)
+#: (test, operation in the test id, exception raised, reason); the admin run's coverage
+#: phase sends the boundary values that find them
 KNOWN_FINDINGS = [
-    ("POST /v1/sessions", OverflowError,
+    ("test_operation_conforms_as_admin", "POST /v1/sessions", OverflowError,
      "schemas/sessions.py Box._order: int((b - a) / step) overflows for a tiny positive "
      "step (5e-324): 500 instead of 422 (multilateration.plan data.volume.step)"),
 ]
@@ -15,8 +16,6 @@ KNOWN_FINDINGS = [
 
 def pytest_collection_modifyitems(items):
     for item in items:
-        if not item.name.startswith("test_operation_conforms["):
-            continue
-        for operation, exc, reason in KNOWN_FINDINGS:
-            if f"[{operation}]" in item.name:
+        for test, operation, exc, reason in KNOWN_FINDINGS:
+            if item.name == f"{test}[{operation}]":
                 item.add_marker(pytest.mark.xfail(raises=exc, strict=True, reason=reason))

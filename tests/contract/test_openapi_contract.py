@@ -37,29 +37,36 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 SEED = 20261215
 MAX_EXAMPLES = 15
 
-CALLERS = {
-    "admin": {"X-Actor": "schemathesis", "X-Roles": "submitter,reviewer,admin,auditor"},
-    "anonymous": {},
-}
+ADMIN = {"X-Actor": "schemathesis", "X-Roles": "submitter,reviewer,admin,auditor"}
+ANONYMOUS: dict[str, str] = {}  # open mode's default: actor anonymous, role submitter
+CALLERS = ("admin", "anonymous")
 
-CONFIG = SchemathesisConfig.from_dict({
-    "seed": SEED,
-    "generation": {"max-examples": MAX_EXAMPLES, "deterministic": True, "database": "none",
-                   "with-security-parameters": False},
-    "phases": {"stateful": {"enabled": False}},
-    "suppress-health-check": ["all"],
-})
+
+def _config(coverage: bool) -> SchemathesisConfig:
+    return SchemathesisConfig.from_dict({
+        "seed": SEED,
+        "generation": {"max-examples": MAX_EXAMPLES, "deterministic": True,
+                       "database": "none", "with-security-parameters": False,
+                       "no-shrink": True},
+        "phases": {"stateful": {"enabled": False}, "coverage": {"enabled": coverage}},
+        "suppress-health-check": ["all"],
+    })
+
 
 APP = create_app()
-schema = schemathesis.openapi.from_dict(APP.openapi(), config=CONFIG)
-schema.app = APP
+SPEC = APP.openapi()
+#: the admin reaches every handler: all phases (the coverage phase's boundary values are
+#: most of the requests); the anonymous caller mostly meets 403s: examples and fuzzing
+admin_schema = schemathesis.openapi.from_dict(SPEC, config=_config(coverage=True))
+anonymous_schema = schemathesis.openapi.from_dict(SPEC, config=_config(coverage=False))
+admin_schema.app = anonymous_schema.app = APP
 STATS: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 
 
 @pytest.fixture(scope="module", autouse=True)
 def seeded_database(tmp_path_factory):
     """A fresh SQLite database with the example networks, a succeeded self-calibration
-    (version 1, approved and active) and a measurement job."""
+    (version 1, approved and active) and a measurement job; open development mode."""
     from fastapi.testclient import TestClient
 
     from service.db.engine import reset_engine
@@ -74,6 +81,9 @@ def seeded_database(tmp_path_factory):
     get_settings.cache_clear()
     reset_engine()
     alembic_upgrade(get_settings().sqlalchemy_url)
+    # open mode throughout: a key made by a generated POST /v1/keys would close the service
+    # (keys are permanent rows), and the rest of the run would meet nothing but 401s
+    mp.setattr("service.security.keys_exist", lambda _db: False)
     reviewer = {"X-Actor": "rita", "X-Roles": "reviewer"}
     with TestClient(APP) as c:
         for ex in NETWORK_EXAMPLES.values():
@@ -89,22 +99,30 @@ def seeded_database(tmp_path_factory):
                 assert c.post(base + "/activate", headers=reviewer, json={}).status_code == 200
     yield
     print(f"\nschemathesis: {len(STATS['operations'])} operations, "
-          + "; ".join(f"{who}: {dict(STATS[who])}" for who in CALLERS))
+          + "; ".join(f"{who}: {dict(STATS[who])}" for who in CALLERS)
+          + f"\nbusiest: {STATS['operations'].most_common(5)}")
     reset_engine()
     get_settings.cache_clear()
     mp.undo()
 
 
-@pytest.mark.parametrize("caller", list(CALLERS))
-@schema.parametrize()
-def test_operation_conforms(case, caller):
-    response = case.call(headers=CALLERS[caller])
-    key = f"{case.operation.method.upper()} {case.operation.path}"
+def _call_and_check(case, caller: str, headers: dict[str, str]) -> None:
+    response = case.call(headers=headers)
     STATS[caller]["requests"] += 1
     STATS[caller][f"status {response.status_code}"] += 1
-    STATS["operations"][key] += 1
+    STATS["operations"][f"{case.operation.method.upper()} {case.operation.path}"] += 1
     try:
-        case.validate_response(response, checks=CHECKS, headers=CALLERS[caller])
+        case.validate_response(response, checks=CHECKS, headers=headers)
     except Exception:
         STATS[caller]["failures"] += 1
         raise
+
+
+@admin_schema.parametrize()
+def test_operation_conforms_as_admin(case):
+    _call_and_check(case, "admin", ADMIN)
+
+
+@anonymous_schema.parametrize()
+def test_operation_conforms_as_anonymous(case):
+    _call_and_check(case, "anonymous", ANONYMOUS)

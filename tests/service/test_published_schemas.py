@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 from schemas.publish import OUT, documents
 
@@ -35,3 +36,17 @@ def test_operation_ids_are_stable_readable_and_unique():
     assert len(ids) == len(set(ids))
     assert not [i for i in ids if "_v1_" in i or i.endswith(("_get", "_post", "_put"))]
     assert {"upload_session", "get_job", "approve_version", "list_audit_events"} <= set(ids)
+
+
+def test_published_openapi_is_the_contract():
+    """The committed document is the post-processed one: problems, not FastAPI's
+    validation models; a security scheme; an example of every session kind."""
+    spec = json.loads(documents()["openapi.json"])
+    assert "HTTPValidationError" not in json.dumps(spec)
+    assert set(spec["components"]["securitySchemes"]) == {"bearerAuth", "apiKeyHeader"}
+    upload = spec["paths"]["/v1/sessions"]["post"]["requestBody"]["content"]
+    assert set(upload["application/json"]["examples"]) == {
+        "multilateration.selfcal", "multilateration.measure", "multilateration.plan",
+        "wmps.orientation", "wmps.measure", "wmps.import"}
+    ids = [op["operationId"] for path in spec["paths"].values() for op in path.values()]
+    assert all(re.fullmatch(r"[a-z]+(_[a-z0-9]+)*", i) for i in ids), ids

@@ -208,9 +208,8 @@ def _submit(args) -> int:
     try:
         body = Path(args.file).read_bytes()
         tables = {}
-        for spec in args.table or ():
-            name, _, csv = spec.partition("=")
-            tables[name.strip()] = Path(csv).read_bytes()
+        for name, csv in args.table or ():
+            tables[name] = Path(csv).read_bytes()
     except OSError as exc:
         print(f"lvmcal submit: cannot read {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
@@ -334,6 +333,13 @@ def _key_line(row) -> str:
             f"{state}")
 
 
+def _table_arg(text: str) -> tuple[str, str]:
+    name, sep, path = text.partition("=")
+    if not (sep and name.strip() and path):
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=CSV (e.g. lengths=lengths.csv)")
+    return name.strip(), path
+
+
 def _iso_time(text: str) -> datetime:
     try:
         return datetime.fromisoformat(text)
@@ -378,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
                     f"file's url, else {DEFAULT_URL}; scripts/serve --port changes the "
                     "port); the API key is $LVMCAL_API_KEY (or $LVMCAL_TOKEN) or the config "
                     "file's key")
-    sp.add_argument("--table", action="append", metavar="NAME=CSV",
+    sp.add_argument("--table", action="append", metavar="NAME=CSV", type=_table_arg,
                     help="send a CSV table part (lengths, absolute, angles) with the "
                     "session: multipart/form-data (repeatable)")
     sp.add_argument("--timeout", type=float, default=300,

@@ -142,6 +142,9 @@ OPERATION_PATCHES: dict[str, dict[str, Any]] = {
                                "and the reason (`finite_number`, `shape`, `too_few_targets`, "
                                "`unknown_network`, `wrong_network_kind`, ...); nothing is "
                                "stored"}}},
+    "get_job": {"responses": {"200": {"headers": {"Retry-After": {
+        "description": "While the job is queued or running: seconds before asking again",
+        "schema": {"type": "string"}}}}}},
     "get_session_raw": {"responses": {"200": {
         "description": "The upload byte for byte, with the Content-Type it was sent with "
                        "(multipart bodies keep their boundary); `Digest` and `ETag` carry "

@@ -211,3 +211,13 @@ def test_with_keys_a_public_address_is_served(env, no_server):
     with unit_of_work() as db:
         create_key(db, site="default", name="ops", roles=["admin"], created_by="test")
     assert main(["api", "--host", "0.0.0.0"]) == 0 and no_server == ["0.0.0.0"]
+
+
+def test_table_files_are_read_and_named(tmp_path, capsys):
+    f = tmp_path / "s.json"
+    f.write_text("{}")
+    assert main(["submit", str(f), "--table", f"lengths={tmp_path / 'missing.csv'}"]) == 2
+    assert "missing.csv" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["submit", str(f), "--table", "lengths.csv"])
+    assert exc.value.code == 2 and "NAME=CSV" in capsys.readouterr().err

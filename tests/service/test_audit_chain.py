@@ -23,15 +23,20 @@ AUDITOR = {"X-Actor": "audrey", "X-Roles": "auditor"}
 BOB = Actor("bob", frozenset({"reviewer"}))
 
 
-@pytest.fixture
-def history(client, network) -> str:
-    """network.created + 3 versions created, one approved, activated, one rejected."""
+def lifecycle_history(network: str) -> None:
+    """3 versions created; 1 approved and activated by bob, 2 rejected (6 events)."""
     for _ in range(3):
         add_version(network, calibration_from(NOMINAL_STATIONS, np.eye(9) * 1e-4))
     with unit_of_work() as db:
         lifecycle.approve(db, network, 1, BOB, "reviewed; approved for production use")
         lifecycle.activate(db, network, 1, BOB)
         lifecycle.reject(db, network, 2, BOB, "outliers at B3")
+
+
+@pytest.fixture
+def history(client, network) -> str:
+    """network.created + the :func:`lifecycle_history` (7 events)."""
+    lifecycle_history(network)
     return network
 
 

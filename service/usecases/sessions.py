@@ -2,6 +2,24 @@
 
 Everything happens in the caller's transaction, so a rejected upload leaves nothing behind.
 Publishing the job to a queue happens only after the commit (see ``service.dispatch``).
+
+**The same bytes twice.** An upload without an Idempotency-Key whose bytes (SHA-256) were
+uploaded before for the same network is refused with 409 ``duplicate_session`` naming the
+earlier session and its job (the newest, if there are several), unless the caller asks for
+a re-run (``rerun=True``): then a new session and job are stored and the upload's audit
+event names the session it re-runs (``details.rerun_of``). With an Idempotency-Key the key
+decides (the same key and bytes answer the original job; a new key is a new session).
+
+What the database guarantees: re-runs are allowed, so there is no unique index on
+(network_id, sha256); the lookup uses the index on ``sessions.sha256``. Two identical
+uploads at once are serialised by a row lock on the network (``SELECT ... FOR UPDATE``,
+taken before the lookup and held until the upload's transaction ends; the same lock the
+version numbering takes, always before the audit head, so the lock order is the same
+everywhere): the second one looks up after the first has committed (PostgreSQL, READ
+COMMITTED: each statement sees what was committed before it) and is refused. SQLite takes
+its write lock at ``BEGIN IMMEDIATE`` (``service.db.engine``), which serialises the two
+transactions as a whole. Bytes are compared, not meaning: the same table sent as a
+multipart body with another boundary, or JSON with other spacing, is another upload.
 """
 
 from __future__ import annotations
@@ -18,7 +36,7 @@ from schemas.sessions import SESSION_KINDS, SessionUpload
 from service.audit import append_event
 from service.db.models import CalibrationVersion, Job, MeasurementSession
 from service.settings import get_settings
-from service.usecases.errors import NotFound, Unprocessable
+from service.usecases.errors import Conflict, NotFound, Unprocessable
 from service.usecases.networks import get_network
 
 _UPLOAD: TypeAdapter[Any] = TypeAdapter(SessionUpload)
@@ -56,18 +74,54 @@ def resolve_calibration_version(db: Session, network_id: str, wanted: str | int,
     return version
 
 
+class DuplicateSession(Conflict):
+    """409: these bytes were uploaded before for this network (see the module docstring).
+
+    ``session_id`` / ``job_id`` name the earlier upload; the problem's ``Location`` header
+    points at its job, as the 202 of the first upload did."""
+
+    title, reason = "Session already uploaded", "duplicate_session"
+
+    def __init__(self, network_id: str, session: MeasurementSession, job: Job | None):
+        self.session_id, self.job_id = session.id, job.id if job else None
+        what = f"session {session.id}" + (f" (job {job.id}, {job.status})" if job else "")
+        super().__init__(f"these bytes were already uploaded for network {network_id!r} as "
+                         f"{what}; send them again with ?rerun=true to compute them again",
+                         field="body")
+        self.headers = {"Location": f"/v1/jobs/{job.id}"} if job else {}
+
+
+def find_duplicate(db: Session, network_id: str, sha256: str
+                   ) -> tuple[MeasurementSession, Job | None] | None:
+    """The newest session of ``network_id`` with these bytes, and its job (or None)."""
+    old = db.execute(select(MeasurementSession).where(
+        MeasurementSession.sha256 == sha256, MeasurementSession.network_id == network_id)
+        .order_by(MeasurementSession.uploaded_at.desc(), MeasurementSession.id.desc())
+        .limit(1)).scalar_one_or_none()
+    if old is None:
+        return None
+    return old, db.execute(select(Job).where(Job.session_id == old.id)).scalar_one_or_none()
+
+
 def submit_session(db: Session, upload, raw: bytes, content_type: str, actor: str,
-                   idempotency_key: str | None = None) -> tuple[MeasurementSession, Job, bool]:
+                   idempotency_key: str | None = None, *,
+                   rerun: bool = False) -> tuple[MeasurementSession, Job, bool]:
     """Store ``raw`` (already validated as ``upload``) and queue its job.
 
     Returns (session, job, created); ``created`` is False when the same Idempotency-Key was
     seen before for this network with the same content (the original job is returned).
+    Without a key, bytes already uploaded for the network raise :class:`DuplicateSession`
+    (409) unless ``rerun``: then they are stored again and the audit event names the
+    session re-run (``rerun_of``).
     """
-    net = get_network(db, upload.network_id, field="network_id")
+    sha = hashlib.sha256(raw).hexdigest()
+    # without a key, lock the network first: concurrent identical uploads look up in turn
+    net = get_network(db, upload.network_id, field="network_id",
+                      for_update=not idempotency_key)
     if SESSION_KINDS[upload.kind] != net.kind:
         raise Unprocessable(f"a {upload.kind} session does not fit {net.kind} network "
                             f"{net.id!r}", field="kind", reason="wrong_network_kind")
-    sha = hashlib.sha256(raw).hexdigest()
+    rerun_of = None
     if idempotency_key:
         old = db.execute(select(MeasurementSession).where(
             MeasurementSession.network_id == net.id,
@@ -78,6 +132,11 @@ def submit_session(db: Session, upload, raw: bytes, content_type: str, actor: st
                                     field="Idempotency-Key", reason="idempotency_mismatch")
             job = db.execute(select(Job).where(Job.session_id == old.id)).scalar_one()
             return old, job, False
+    else:
+        dup = find_duplicate(db, net.id, sha)
+        if dup is not None and not rerun:
+            raise DuplicateSession(net.id, *dup)
+        rerun_of = dup[0].id if dup is not None else None
 
     version_id = None
     wanted = getattr(upload.data, "calibration_version", None)
@@ -99,7 +158,8 @@ def submit_session(db: Session, upload, raw: bytes, content_type: str, actor: st
     db.flush()
     append_event(db, actor=actor, action="session.uploaded", subject_type="session",
                  subject_id=sess.id, network_id=net.id, after_sha256=sha,
-                 details={"kind": upload.kind, "bytes": len(raw), "job_id": job.id})
+                 details={"kind": upload.kind, "bytes": len(raw), "job_id": job.id,
+                          **({"rerun_of": rerun_of} if rerun_of else {})})
     return sess, job, True
 
 

@@ -3,8 +3,22 @@
 It carries everything the version is (parameters, full covariance, datum, statistics,
 provenance), its review and activation signatures, the audit events about the version, its
 producing job and its input sessions (each with its chain hash), the result of re-checking
-the version's own hashes, and the audit chain's head at export time. ``record_sha256`` is
-the SHA-256 of the canonical JSON of the record without that field.
+the version's own hashes and of its events' links, and the audit chain's head as of the
+record's newest event.
+
+``record_sha256`` is the SHA-256 of the canonical JSON of the record without that field and
+without ``generated_at`` (the only part that changes from one export to the next): it is
+the record's HTTP ETag, and it changes only when the record does -- a transition of the
+version, a new event about it, its job or its sessions, a stored or refreshed document, or
+a change of the network's tolerances or instruments -- never because unrelated events
+were appended to the chain.
+
+Verification cost: the record re-hashes only its own events (with the audit key: keyed
+links, no downgrade to a SHA-256 link) and checks that each is linked into the chain (its
+predecessor's stored hash, its successor's link back, or the chain's head) -- a few rows,
+however long the chain (:func:`verify_events`). The whole chain, its checkpoints and the
+records' agreement with their events are verified by ``GET /v1/audit/verify``
+(:func:`service.audit.verify_chain`).
 """
 
 from __future__ import annotations
@@ -17,9 +31,11 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.audit import verify_chain
+from service.audit import link_kind, load_key
+from service.audit.chain import GENESIS, KEYED, MISMATCH, UNCHECKED, UNKEYED
 from service.db.models import (
     Artifact,
+    AuditEvent,
     CalibrationVersion,
     Job,
     MeasurementSession,
@@ -59,12 +75,8 @@ def version_record(db: Session, network_id: str, number: int, *,
     cov = load_covariance(v)
     session_ids = [i.get("session_id") for i in v.inputs]
     events = events_about(db, [v.id, job.id if job else None, *session_ids])
-    head = chain_head(db)
-    chain = None
-    if verify_log:
-        res = verify_chain(db)
-        chain = {"valid": res.valid, "events": res.events, "head_hash": res.head_hash,
-                 "problems": res.problems}
+    newest = events[-1] if events else None
+    chain = verify_events(db, events) if verify_log else None
     record: dict[str, Any] = {
         "record_type": RECORD_TYPE, "schema_version": RECORD_SCHEMA, "generated_at": utcnow(),
         "network": {"id": net.id, "name": net.name, "kind": net.kind,
@@ -98,11 +110,83 @@ def version_record(db: Session, network_id: str, number: int, *,
                        "href": f"/v1/networks/{network_id}/versions/{number}/{a.name}"}
                       for a in version_artifacts(db, v.id)],
         "audit": {"events": [event_dict(e) for e in events],
-                  "chain_head": {"seq": head.seq, "hash": head.hash},
+                  # the chain's head right after the record's newest event
+                  "chain_head": None if newest is None else {
+                      "seq": newest.seq, "hash": newest.hash, "at": newest.at},
                   "verification": chain},
     }
-    record["record_sha256"] = hashlib.sha256(canonical(record).encode()).hexdigest()
+    record["record_sha256"] = record_hash(record)
     return record
+
+
+#: record fields outside ``record_sha256`` (the hash itself and the export time)
+UNHASHED = ("record_sha256", "generated_at")
+
+
+def record_hash(record: dict[str, Any]) -> str:
+    """SHA-256 of the canonical JSON of a record without :data:`UNHASHED` fields."""
+    body = {k: val for k, val in record.items() if k not in UNHASHED}
+    return hashlib.sha256(canonical(body).encode()).hexdigest()
+
+
+def verify_events(db: Session, events: list[AuditEvent]) -> dict[str, Any]:
+    """Re-hash ``events`` (a record's own, in chain order) and check their links into the
+    chain, with the configured audit key (:func:`service.audit.link_kind`):
+
+    * each event's hash is its keyed (HMAC) link, or its SHA-256 link -- and then not right
+      after a keyed event (a downgrade: a forgery);
+    * its ``prev_hash`` is the stored hash of event seq - 1 (the genesis hash for seq 1);
+    * event seq + 1 links back to its hash, or, for the chain's last event, the head row
+      names it.
+
+    Reads only the neighbours' (seq, prev_hash, hash) and re-hashes only ``events`` (and
+    the predecessor of an unkeyed one), however long the chain. The result does not depend
+    on events appended later (the head check becomes the successor check), so the record
+    stays the same. What it cannot see -- another event changed, a whole tail rewritten --
+    the full verification (``GET /v1/audit/verify``, with the checkpoints) does."""
+    problems: list[str] = []
+    key = load_key()
+    own = {int(e.seq) for e in events}
+    wanted = {s for e in events for s in (int(e.seq) - 1, int(e.seq) + 1)
+              if s >= 1 and s not in own}
+    rows = {int(s): (p, h) for s, p, h in db.execute(
+        select(AuditEvent.seq, AuditEvent.prev_hash, AuditEvent.hash)
+        .where(AuditEvent.seq.in_(sorted(wanted))))} if wanted else {}
+    rows.update({int(e.seq): (e.prev_hash, e.hash) for e in events})
+    kinds = {int(e.seq): link_kind(e, key) for e in events}
+    head = chain_head(db) if events else None
+    for ev in events:
+        seq = int(ev.seq)
+        kind = kinds[seq]
+        if kind == MISMATCH:
+            problems.append(f"event {seq}: content does not match its hash")
+        elif kind == UNCHECKED:
+            problems.append(f"event {seq}: not a SHA-256 link; its MAC cannot be checked "
+                            "without the audit key")
+        elif kind == UNKEYED and key is not None and seq > 1:
+            before = kinds.get(seq - 1)
+            if before is None and (prev_ev := db.get(AuditEvent, seq - 1)) is not None:
+                before = link_kind(prev_ev, key)
+            if before == KEYED:
+                problems.append(f"event {seq}: unkeyed SHA-256 link after a keyed event: "
+                                "a forgery")
+        prev = GENESIS if seq == 1 else (rows.get(seq - 1) or (None, None))[1]
+        if prev is None:
+            problems.append(f"event {seq - 1} (before event {seq}) is missing")
+        elif ev.prev_hash != prev:
+            problems.append(f"event {seq}: link to the previous event is broken")
+        nxt = rows.get(seq + 1)
+        if nxt is not None:
+            if nxt[0] != ev.hash:
+                problems.append(f"event {seq + 1}: link to event {seq} is broken")
+        elif head.seq != seq or head.hash != ev.hash:
+            problems.append(f"event {seq + 1} (after event {seq}) is missing"
+                            if head.seq > seq else
+                            f"chain head says event {head.seq} ({head.hash[:12]}...), "
+                            f"not event {seq}")
+    return {"scope": "the record's events and their links into the chain",
+            "valid": not problems, "events": len(events), "problems": problems[:50],
+            "keyed": key is not None, "full_verification": "/v1/audit/verify"}
 
 
 # ------------------------------------------------------------------ readable documents

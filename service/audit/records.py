@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from sqlalchemy import select
@@ -59,6 +59,14 @@ class _Ev:
     before: str | None
     after: str | None
     details: dict
+
+
+def _parse(stamp: Any) -> datetime | None:
+    try:
+        t = datetime.fromisoformat(str(stamp))
+    except ValueError:
+        return None
+    return t if t.tzinfo else t.replace(tzinfo=UTC)
 
 
 def _norm(name: str | None) -> str | None:
@@ -141,9 +149,14 @@ class _Check:
         if _norm(by) != _norm(ev.actor):
             self.add(f"{where}: {what} recorded as by {by!r}, its {ev.action} event "
                      f"({ev.seq}) was signed by {ev.actor!r}")
-        if at is None or not (ev.at - self.slack <= at <= ev.at):
+        stamp = ev.details.get(f"{'reviewed' if what == 'approval' else 'activated'}_at")
+        if stamp is not None:  # the event carries the recorded time: exactly that
+            ok = at is not None and _parse(stamp) == at
+        else:  # the event was appended right after the row was written
+            ok = at is not None and ev.at - self.slack <= at <= ev.at
+        if not ok:
             self.add(f"{where}: {what} recorded at {at.isoformat() if at else None}, its "
-                     f"{ev.action} event ({ev.seq}) at {ev.at.isoformat()}")
+                     f"{ev.action} event ({ev.seq}) at {stamp or ev.at.isoformat()}")
         if event_override is not _MISSING:
             reason = (event_override or {}).get("reason") if isinstance(
                 event_override, dict) else event_override

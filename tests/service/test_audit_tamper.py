@@ -439,3 +439,103 @@ def test_the_key_file_is_created_once_with_mode_0600(env, monkeypatch):
     monkeypatch.setenv("LVMCAL_AUDIT_KEY_CREATE", "false")
     with pytest.raises(AuditKeyError, match="no audit key"):
         require_key()
+
+
+def test_checkpoint_and_verify_commands(client, history, tmp_path, capsys):
+    """``lvmcal audit-checkpoint --out`` and ``audit-verify --checkpoint`` (service.audit.cli,
+    parsed as service.cli wires them)."""
+    import argparse
+
+    from service.audit.cli import (
+        add_checkpoint_parser,
+        add_verify_arguments,
+        checkpoint_command,
+        verify_command,
+    )
+    from tests.service.test_audit_chain import cli_json
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="cmd")
+    add_checkpoint_parser(sub)
+    verify = sub.add_parser("audit-verify")
+    verify.add_argument("--versions", action="store_true")
+    add_verify_arguments(verify)
+    out = tmp_path / "anchor.json"
+    assert checkpoint_command(parser.parse_args(["audit-checkpoint", "--out", str(out)])) == 0
+    doc = cli_json(capsys)
+    assert doc["seq"] == 8 and doc["key_id"] == load_key().key_id
+    assert json.loads(out.read_text()) == doc
+    args = parser.parse_args(["audit-verify", "--versions", "--checkpoint", str(out)])
+    assert verify_command(args) == 0
+    r = cli_json(capsys)
+    assert r["valid"] and r["checkpoints"] == 2 and r["versions_checked"] == 3
+    six = _events()[5]
+    tamper(CHAIN, ["DELETE FROM audit_events WHERE seq > 6",
+                   ("UPDATE audit_head SET seq = 6, hash = :h", {"h": six.hash})])
+    assert verify_command(args) == 1
+    assert any(f"checkpoint {out} (event 8" in p for p in cli_json(capsys)["problems"])
+
+
+def test_roles_sql_owner_migrates_and_the_app_role_runs_the_service(env, monkeypatch):
+    """deploy/postgres/roles.sql in a database of its own: the owner (not a superuser) runs
+    the migrations and owns the tables, yet cannot skip the triggers; the application role
+    runs the service and owns nothing."""
+    import subprocess
+
+    from sqlalchemy.engine import make_url
+
+    from tests.conftest import PG_URL, ROOT, alembic_upgrade
+
+    if not PG_URL:
+        pytest.skip("PostgreSQL roles only")
+    tag = uuid.uuid4().hex[:8]
+    owner, app, db = f"lvmcal_owner_{tag}", f"lvmcal_app_{tag}", f"lvmcal_roles_{tag}"
+    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{db}"'))
+    base = make_url(PG_URL).set(database=db)
+    urls = {r: base.set(username=r).render_as_string(hide_password=False) for r in (owner, app)}
+    try:
+        subprocess.run(["psql", "-X", "-q", "-h", base.host or "127.0.0.1",
+                        "-p", str(base.port or 5432), "-U", base.username or "postgres",
+                        "-d", db, "-v", f"owner={owner}", "-v", f"app={app}",
+                        "-f", str(ROOT / "deploy" / "postgres" / "roles.sql")],
+                       check=True, capture_output=True, text=True)
+        monkeypatch.setenv("LVMCAL_DB_APP_ROLE", app)
+        alembic_upgrade(urls[owner])
+        as_owner = create_engine(urls[owner])
+        try:
+            for sql, message in {"TRUNCATE audit_events": "TRUNCATE refused",
+                                 f"UPDATE audit_head SET hash = '{'1' * 64}'": "one event",
+                                 "SET session_replication_role = replica": "permission denied",
+                                 }.items():
+                with pytest.raises(Exception, match=message), as_owner.begin() as c:
+                    c.execute(text(sql))
+            with as_owner.connect() as c:
+                assert set(c.execute(text("SELECT tableowner FROM pg_tables WHERE schemaname "
+                                          "= 'public'")).scalars()) == {owner}
+        finally:
+            as_owner.dispose()
+        monkeypatch.setenv("LVMCAL_DATABASE_URL", urls[app])
+        get_settings.cache_clear()
+        reset_engine()
+        from tests.service.test_registry_support import make_network
+
+        net = make_network("cell-r")
+        add_version(net, calibration_from(NOMINAL_STATIONS, np.eye(9) * 1e-4))
+        with unit_of_work() as s:
+            lifecycle.approve(s, net, 1, BOB, "approved for production use")
+        with unit_of_work() as s:
+            assert verify_chain(s).valid
+        for sql, message in {"DELETE FROM calibration_versions": "permission denied",
+                             "ALTER TABLE audit_head DISABLE TRIGGER ALL": "must be owner"
+                             }.items():
+            with pytest.raises(Exception, match=message), unit_of_work() as s:
+                s.execute(text(sql))
+    finally:
+        reset_engine()
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)'))
+            for role in (app, owner):
+                c.execute(text(f"DROP ROLE IF EXISTS {role}"))
+        admin.dispose()

@@ -224,7 +224,7 @@ def _liveness_during_uploads(c: httpx.Client, n_uploads: int = 6) -> dict:
     def uploader() -> None:
         with httpx.Client(base_url=str(c.base_url), timeout=120) as u:
             for _ in range(n_uploads):
-                u.post("/v1/sessions", content=big,
+                u.post("/v1/sessions", content=big, params={"rerun": "true"},  # stored each time
                        headers={"Content-Type": "application/json"})
         done.set()
 

@@ -74,7 +74,7 @@ class WebhookList(BaseModel):
 
 
 # ------------------------------------------------------------------------- events
-class VersionRef(BaseModel):
+class WebhookVersionRef(BaseModel):
     id: str
     number: int
 
@@ -89,7 +89,7 @@ class JobEventData(BaseModel):
     attempt: int | None = Field(description="The attempt that finished the job.")
     qa_verdict: QaVerdict | None = Field(description="The QA verdict; 'fail' for a failed job.")
     error: JobError | None = Field(description="Why a failed job failed.")
-    created_version: VersionRef | None = Field(
+    created_version: WebhookVersionRef | None = Field(
         description="Calibration jobs: the version the job created.")
     audit_seq: int = Field(description="The audit event this event reports.")
     links: dict[str, str]

@@ -44,6 +44,7 @@ def migrate() -> None:
 
     cfg = Config(str(ROOT / "alembic.ini"))
     cfg.attributes["skip_logging"] = True
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # not "Context impl SQLiteImpl"
     command.upgrade(cfg, "head")
 
 
@@ -124,8 +125,11 @@ def _api(args) -> int:
 def _run_api(args) -> int:
     import uvicorn
 
+    from service.logging import uvicorn_log_config
+
+    # our middleware writes the access line (with the request id); uvicorn's is off
     uvicorn.run("service.api.app:create_app", factory=True, host=args.host, port=args.port,
-                log_level="info")
+                log_config=uvicorn_log_config(), access_log=False)
     return 0
 
 
@@ -215,7 +219,7 @@ def _submit(args) -> int:
         return 2
     try:
         with LvmcalClient(url, key=key, timeout=60) as api:
-            return submit(api, body, timeout=args.timeout, tables=tables)
+            return submit(api, body, timeout=args.timeout, tables=tables, rerun=args.rerun)
     except ServiceUnreachable as exc:
         print(f"lvmcal submit: {exc}; is it running (scripts/serve)? the URL is set with "
               "--url, LVMCAL_URL or the config file", file=sys.stderr)
@@ -223,7 +227,8 @@ def _submit(args) -> int:
 
 
 def submit(client, body: bytes, *, timeout: float = 300, pause=time.sleep,
-           out=None, err=None, tables: Mapping[str, bytes] | None = None) -> int:
+           out=None, err=None, tables: Mapping[str, bytes] | None = None,
+           rerun: bool = False) -> int:
     """Upload ``body`` (with CSV ``tables``: multipart), wait for its job, print the result
     summary (stdout, JSON) and the QA verdict with the failed checks (stderr). ``client``:
     an :class:`~service.client.LvmcalClient`, or an httpx-like client it wraps.
@@ -236,7 +241,7 @@ def submit(client, body: bytes, *, timeout: float = 300, pause=time.sleep,
     out, err = out or sys.stdout, err or sys.stderr
     api = client if isinstance(client, LvmcalClient) else LvmcalClient(http=client)
     try:
-        job = api.upload_session(body, tables=tables or None)["job"]
+        job = api.upload_session(body, tables=tables or None, rerun=rerun)["job"]
     except ApiError as exc:
         print(f"lvmcal submit: upload refused: {exc}", file=err)
         return 1
@@ -387,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--table", action="append", metavar="NAME=CSV", type=_table_arg,
                     help="send a CSV table part (lengths, absolute, angles) with the "
                     "session: multipart/form-data (repeatable)")
+    sp.add_argument("--rerun", action="store_true",
+                    help="compute bytes uploaded before again (without it the service "
+                    "answers 409 duplicate_session naming the earlier session)")
     sp.add_argument("--timeout", type=float, default=300,
                     help="seconds to wait for the job to finish (default %(default)s)")
     sp = sub.add_parser("keys", help="API keys: create (prints the key once), list, revoke")
@@ -407,9 +415,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    logging.getLogger("httpx").setLevel(logging.WARNING)
+    from service.logging import configure_logging
+
     args = build_parser().parse_args(argv)
+    if args.cmd in ("submit", "keys"):  # a person at a terminal: only problems, readable
+        configure_logging(json=False, level="WARNING")
+    else:  # servers and workers: one JSON object per line (LVMCAL_LOG_FORMAT=console)
+        configure_logging()
     if args.cmd == "migrate":
         migrate()
         return 0

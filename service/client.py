@@ -192,19 +192,21 @@ class LvmcalClient:
 
     def upload_session(self, session: Mapping[str, Any] | bytes, *,
                        tables: Mapping[str, bytes | str] | None = None,
-                       idempotency_key: str | None = None) -> dict:
+                       idempotency_key: str | None = None, rerun: bool = False) -> dict:
         """Upload a session (a dict, or JSON bytes as they are); with ``tables`` (CSV by
         table name: ``lengths``, ``absolute``, ``angles``) as multipart/form-data. Returns
         the acceptance ({session_id, sha256, job}); the job is queued (or, for a repeated
-        Idempotency-Key with the same body, the original one)."""
+        Idempotency-Key with the same body, the original one). Bytes uploaded before
+        without a key answer 409 ``duplicate_session`` unless ``rerun``."""
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+        params = {"rerun": "true"} if rerun else None
         raw = session if isinstance(session, bytes) else json.dumps(session).encode()
         if tables:
             files = [("session", ("session.json", raw, "application/json"))]
             files += [(name, (f"{name}.csv", body.encode() if isinstance(body, str) else body,
                               "text/csv")) for name, body in tables.items()]
-            return self._json("upload_session", files=files, headers=headers)
-        return self._json("upload_session", content=raw,
+            return self._json("upload_session", files=files, headers=headers, params=params)
+        return self._json("upload_session", content=raw, params=params,
                           headers={**headers, "Content-Type": "application/json"})
 
     def get_session(self, session_id: str) -> dict:

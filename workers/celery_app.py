@@ -15,7 +15,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import setup_logging, worker_process_init
 from kombu import Queue
 
 from service.settings import get_settings
@@ -62,6 +62,15 @@ def get_celery() -> Celery:
 
 
 app = get_celery()
+
+
+@setup_logging.connect
+def _structured_logging(loglevel=None, **_kwargs) -> None:
+    """Celery's logs as one JSON object per line with secrets masked, like the API's
+    (connecting this signal makes Celery skip its own logging set-up)."""
+    from service.logging import configure_logging
+
+    configure_logging(level=loglevel or None)
 
 
 @worker_process_init.connect

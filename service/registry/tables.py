@@ -34,6 +34,7 @@ from metrology.adjustment.coverage import (
     coverage_factor,
     region_radius,
 )
+from service.reports.checks.tables import transmitter_centre_cov
 
 #: the job kinds whose results carry points, and what the points are
 POINT_KINDS = {"multilateration.measure": "measured points",
@@ -414,16 +415,6 @@ def _transmitters(p: Mapping[str, Any], names: list[str], cov: np.ndarray,
 
 
 def centre_covariance(R: np.ndarray, T: np.ndarray, C6: np.ndarray) -> np.ndarray:
-    """Covariance (3, 3) mm^2 of a transmitter's head centre c = -R^T T from the covariance
-    of its pose parameters (delta rad, dT mm; R = Exp([delta]x) R_hat, T = T_hat + dT).
-
-    c = -R_hat^T Exp(-[delta]x) (T_hat + dT) ~ c_hat + R_hat^T [delta]x T - R_hat^T dT
-      = c_hat - R_hat^T [T]x delta - R_hat^T dT,  so  J = [-R^T [T]x, -R^T].
-
-    (:func:`service.reports.checks.tables.transmitter_centre_cov`, used by the version
-    report, has the rotation block with the opposite sign, which flips the rotation /
-    translation cross terms.)
-    """
-    Tx = np.array([[0.0, -T[2], T[1]], [T[2], 0.0, -T[0]], [-T[1], T[0], 0.0]])
-    J = np.hstack([-R.T @ Tx, -R.T])
-    return J @ C6 @ J.T
+    """Covariance (3, 3) mm^2 of a transmitter's head centre c = -R^T T from its pose
+    covariance (the version report's own function, so CSV and report agree)."""
+    return transmitter_centre_cov(R, T, C6)

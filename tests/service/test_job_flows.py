@@ -321,7 +321,7 @@ def test_replay_and_audit_verify_commands(client, network, env):
 
 def test_published_plan_example_runs(client, network):
     """The OpenAPI example of a plan upload is a session that plans successfully."""
-    from service.api.routes.jobs import PLAN_EXAMPLE
+    from service.api.examples import PLAN as PLAN_EXAMPLE
 
     job = _run(client, {**PLAN_EXAMPLE, "network_id": network})
     assert job["status"] == "succeeded", job

@@ -241,7 +241,7 @@ def test_record_json_has_everything_and_the_chain_head(client, network):
     verify = client.get("/v1/audit/verify", headers=AUDITOR).json()
     assert rec["audit"]["chain_head"]["hash"] == verify["head_hash"]
     assert rec["audit"]["verification"]["valid"] and rec["integrity"]["content_problems"] == []
-    body = {k: v for k, v in rec.items() if k != "record_sha256"}
+    body = {k: v for k, v in rec.items() if k not in ("record_sha256", "generated_at")}
     canon = json.dumps(body, sort_keys=True, separators=(",", ":"))
     assert hashlib.sha256(canon.encode()).hexdigest() == rec["record_sha256"]
 

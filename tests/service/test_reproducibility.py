@@ -22,8 +22,9 @@ def _session_without_nominal(network: str) -> dict:
     return selfcal_upload(network, relative_lengths(st, pts[0], pts[1:], 0.001, rng), 0.001)
 
 
-def _run(client, raw: bytes) -> tuple[dict, bytes]:
-    r = client.post("/v1/sessions", content=raw, headers={"Content-Type": "application/json"})
+def _run(client, raw: bytes, *, rerun: bool = False) -> tuple[dict, bytes]:
+    r = client.post("/v1/sessions", content=raw, headers={"Content-Type": "application/json"},
+                    params={"rerun": "true"} if rerun else None)
     assert r.status_code == 202, r.text
     job_id = r.json()["job"]["id"]
     assert execute_job(job_id, "test-worker") == "succeeded"
@@ -34,7 +35,7 @@ def _run(client, raw: bytes) -> tuple[dict, bytes]:
 def test_same_upload_gives_the_same_result_bytes_and_replays_bit_for_bit(client, network):
     raw = json.dumps(_session_without_nominal(network)).encode()
     _a, a_bytes = _run(client, raw)
-    _b, b_bytes = _run(client, raw)
+    _b, b_bytes = _run(client, raw, rerun=True)  # a deliberate re-run of the same bytes
     assert a_bytes == b_bytes
     seeds = []
     for number in (1, 2):

@@ -32,53 +32,6 @@ from service.usecases.scope import site_network_ids, visible_job, visible_sessio
 router = APIRouter(tags=["sessions and jobs"])
 _CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
 
-_PAPER_STATIONS = [[0.0, 0.0, 0.0], [3000.0, 0.0, 0.0], [1500.0, 2598.1, 0.0],
-                   [1500.0, 866.0, -1224.7]]
-UPLOAD_EXAMPLE = {
-    "network_id": "cell-7", "kind": "multilateration.selfcal",
-    "measured_at": "2026-12-01T08:00:00Z", "operator": "J. Smith",
-    "units": {"length": "mm", "angle": "rad"},
-    "instruments": [{"id": "B1", "serial": "LTI-0042"}],
-    "data": {"stations": [{"id": f"B{i + 1}", "nominal": p}
-                          for i, p in enumerate(_PAPER_STATIONS)],
-             # 10 targets of the paper's box seen by 4 stations (40 readings, 39 unknowns:
-             # the smallest solvable session); a null would be a missing reading
-             "lengths": [[502.99, -58.3968, 1041.2653, 682.4071],
-                         [946.3017, -1125.1278, 1196.4181, 455.7473],
-                         [1699.2159, 1188.2654, 1091.8991, 1524.3643],
-                         [839.696, -419.6763, -123.9411, 140.4491],
-                         [446.1637, -1563.1681, -40.4644, -487.5701],
-                         [-415.8636, -579.1575, 668.4978, -63.1375],
-                         [-322.0803, -980.0619, -1398.5029, -1336.0119],
-                         [-709.5993, -1392.5283, -376.4633, -1109.4679],
-                         [-137.7857, -1388.7144, -310.843, -760.5627],
-                         [1200.3427, 912.5588, 783.8759, 1123.7256]], "sigma": 0.001},
-}
-PLAN_EXAMPLE = {
-    "network_id": "cell-7", "kind": "multilateration.plan",
-    "measured_at": "2026-12-01T08:00:00Z", "operator": "J. Smith",
-    "data": {"layout_name": "as drawn", "sigma": 0.001,
-             "stations": [{"id": f"B{i + 1}", "nominal": p}
-                          for i, p in enumerate(_PAPER_STATIONS)],
-             "targets": [[500.0, 400.0, 900.0], [2500.0, 600.0, 1800.0],
-                         [1500.0, 2400.0, 2600.0], [800.0, 1900.0, 3300.0],
-                         [2200.0, 1500.0, 1200.0], [1400.0, 900.0, 2100.0],
-                         [300.0, 2800.0, 1500.0], [2900.0, 2700.0, 3000.0],
-                         [1000.0, 100.0, 2800.0], [1900.0, 1200.0, 600.0]],
-             "volume": {"min": [0.0, 0.0, 500.0], "max": [3000.0, 3000.0, 3500.0],
-                        "step": 500.0},
-             "alternatives": [{"name": "B4 lower", "stations": [
-                 {"id": f"B{i + 1}", "nominal": [*p[:2], -3000.0 if i == 3 else p[2]]}
-                 for i, p in enumerate(_PAPER_STATIONS)]}]},
-}
-UPLOAD_EXAMPLES = {
-    "selfcal": {"summary": "Self-calibration of a 4-station network (10 targets)",
-                "value": UPLOAD_EXAMPLE},
-    "plan": {"summary": "Two layouts planned side by side (no readings needed)",
-             "value": PLAN_EXAMPLE},
-}
-
-
 def job_out(job: Job, created: CreatedVersion | None = None,
             qa_verdict: str | None = None) -> JobOut:
     links = {"self": f"/v1/jobs/{job.id}", "result": f"/v1/jobs/{job.id}/result",
@@ -119,8 +72,8 @@ def jobs_out(db: Session, jobs: list[Job]) -> list[JobOut]:
     "/sessions", status_code=status.HTTP_202_ACCEPTED, response_model=SessionAccepted,
     summary="Upload a measurement session; its job is queued",
     openapi_extra={"requestBody": {"required": True, "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/SessionUpload"},
-                             "examples": UPLOAD_EXAMPLES},
+        # its examples, one per session kind: service.api.examples (added by openapi.py)
+        "application/json": {"schema": {"$ref": "#/components/schemas/SessionUpload"}},
         "multipart/form-data": {
             "schema": {"type": "object", "required": ["session"], "properties": {
                 "session": {"type": "string", "description": "The JSON envelope; table fields "
@@ -133,21 +86,33 @@ def jobs_out(db: Session, jobs: list[Job]) -> list[JobOut]:
             "encoding": {"session": {"contentType": "application/json"},
                          **{n: {"contentType": "text/csv"}
                             for n in ("lengths", "absolute", "angles")}}}}}},
-    responses={422: {"description": "Invalid upload (RFC 9457 problem)"},
-               413: {"description": "Body too large"}},
+    responses={200: {"description": "The same Idempotency-Key and bytes were accepted "
+                      "before: the original session and job"},
+               409: {"description": "The same bytes were uploaded before for this network "
+                     "without an Idempotency-Key (duplicate_session; Location: its job); "
+                     "?rerun=true computes them again"},
+               422: {"description": "Invalid upload (RFC 9457 problem)"},
+               413: {"description": "Body too large"},
+               503: {"description": "Too many jobs waiting (queue_full; Retry-After)"}},
 )
 async def upload_session(request: Request, response: Response,
-                         idempotency_key: str | None = Header(None, max_length=200),
+                         idempotency_key: str | None = Header(
+                             None, min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$",
+                             description="A client-chosen key: the same key with the same "
+                             "bytes answers 200 with the original job (a safe retry)"),
+                         rerun: bool = Query(False, description="Store and compute bytes "
+                                             "uploaded before again (else 409 "
+                                             "duplicate_session)"),
                          actor: Actor = Depends(requires("submit"))):
     # only the body is read on the event loop; parsing, validation, the database and the
     # broker run in the thread pool, so a large upload never stalls other requests
     raw = await request.body()
     return await run_in_threadpool(_accept_upload, raw, request.headers.get("content-type", ""),
-                                   request.url.path, response, idempotency_key, actor)
+                                   request.url.path, response, idempotency_key, actor, rerun)
 
 
 def _accept_upload(raw: bytes, header: str, path: str, response: Response,
-                   idempotency_key: str | None, actor: Actor):
+                   idempotency_key: str | None, actor: Actor, rerun: bool = False):
     """Validate and store an upload, commit, then publish its job (thread pool)."""
     header = header.strip()
     ctype = header.split(";")[0].strip().lower()
@@ -181,7 +146,8 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
             raise Unprocessable(f"unknown network {upload.network_id!r}", field="network_id",
                                 reason="unknown_network")
         sess, job, created = sessions_uc.submit_session(db, upload, raw, stored_type,
-                                                        actor.name, idempotency_key)
+                                                        actor.name, idempotency_key,
+                                                        rerun=rerun)
         db.commit()
         accepted = SessionAccepted(session_id=sess.id, sha256=sess.sha256,
                                    job=jobs_out(db, [job])[0])

@@ -191,8 +191,11 @@ def get_covariance(network_id: str, number: VersionNumber, request: Request,
 
 @router.get("/versions/{number}/record.json", summary="The calibration record to file (everything, "
             "with the version's audit events and the chain head)")
-def get_record(network_id: str, number: VersionNumber, db: Session = Depends(db_session)):
+def get_record(network_id: str, number: VersionNumber, if_none_match: str | None = Header(None),
+               db: Session = Depends(db_session)):
     record = export.version_record(db, network_id, number)
+    if _etag_matches(if_none_match, record["record_sha256"]):  # stable apart from the time
+        return Response(status_code=304, headers={"ETag": f'"{record["record_sha256"]}"'})
     name = f"{network_id}-v{number}-record.json"
     return _json(record, record["record_sha256"],
                  **{"Content-Disposition": f'attachment; filename="{name}"'})

@@ -134,11 +134,14 @@ def transmitter_centre_cov(R: np.ndarray | None, T: np.ndarray | None, C6: np.nd
                            ) -> np.ndarray | None:
     """Covariance (3, 3) mm² of the centre c = -Rᵀ T from the pose covariance (rad, mm).
 
-    With R = Exp([δ]×) R̂ and T = T̂ + dT: dc = -R̂ᵀ [T]× ... precisely dc = R̂ᵀ [T]× δ - R̂ᵀ dT.
+    With R = Exp([δ]×) R̂ (the engine's left perturbation) and T = T̂ + dT:
+    c = -R̂ᵀ Exp(-[δ]×) (T̂ + dT) ≈ ĉ + R̂ᵀ [δ]× T̂ - R̂ᵀ dT = ĉ - R̂ᵀ [T]× δ - R̂ᵀ dT,
+    so J = [-R̂ᵀ [T]×, -R̂ᵀ] (tests/service/test_transmitter_centre.py checks it against
+    finite differences of :meth:`metrology.wmps.model.Transmitter.perturbed`).
     """
     if R is None or T is None:
         return None
     Tx = np.array([[0, -T[2], T[1]], [T[2], 0, -T[0]], [-T[1], T[0], 0]])
-    J = np.hstack([R.T @ Tx, -R.T])
+    J = np.hstack([-R.T @ Tx, -R.T])
     return J @ C6 @ J.T
 

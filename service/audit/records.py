@@ -81,12 +81,19 @@ def _state_hash(v: Any, status: str) -> str:
     return state_hash(v, status)  # a row with content_sha256 will do
 
 
+#: the details of version events the checks read (the rest is not kept in memory)
+_VERSION_DETAILS = ("number", "job_id", "content_sha256", "from", "to", "meaning", "override",
+                    "reviewed_at", "activated_at")
+
+
 class _Events:
-    """The events the records are checked against, read once in seq order."""
+    """What the records are checked against, read once in seq order and kept small: the
+    version events (with the details the checks read), each job's last outcome, each
+    session's uploads, the networks created, and the first event naming each subject."""
 
     def __init__(self, db: Session, batch: int):
         self.versions: dict[str, list[_Ev]] = defaultdict(list)
-        self.jobs: dict[str, list[_Ev]] = defaultdict(list)
+        self.outcomes: dict[str, str] = {}  # job id -> its last job.succeeded / job.failed
         self.uploads: dict[str, list[_Ev]] = defaultdict(list)  # session id -> uploads
         self.networks: set[str] = set()
         self.subjects: dict[str, dict[str, int]] = defaultdict(dict)  # type -> id -> seq
@@ -99,23 +106,28 @@ class _Events:
                               .order_by(AuditEvent.seq).limit(batch)).all()
             if not rows:
                 break
-            for seq, action, actor, at, stype, sid, net, before, after, details in rows:
-                self._add(_Ev(int(seq), action, actor, at, net, before, after,
-                              details or {}), stype, sid)
-                last = int(seq)
+            for row in rows:
+                self._add(row)
+                last = int(row.seq)
 
-    def _add(self, ev: _Ev, stype: str, sid: str) -> None:
-        self.subjects[stype].setdefault(sid, ev.seq)
+    def _add(self, row: Any) -> None:
+        seq, action, stype, sid, details = (int(row.seq), row.action, row.subject_type,
+                                            row.subject_id, row.details or {})
+        self.subjects[stype].setdefault(sid, seq)
         if stype == "calibration_version":
-            self.versions[sid].append(ev)
+            self.versions[sid].append(_Ev(
+                seq, action, row.actor, row.at, row.network_id, row.before_sha256,
+                row.after_sha256, {k: details[k] for k in _VERSION_DETAILS if k in details}))
         elif stype == "job":
-            self.jobs[sid].append(ev)
-        elif ev.action == "session.uploaded":
-            self.uploads[sid].append(ev)
-            job_id = ev.details.get("job_id")
+            if action in _OUTCOMES:
+                self.outcomes[sid] = action
+        elif action == "session.uploaded":
+            job_id = details.get("job_id")
+            self.uploads[sid].append(_Ev(seq, action, row.actor, row.at, row.network_id, None,
+                                         row.after_sha256, {"job_id": job_id}))
             if job_id:
-                self.subjects["job"].setdefault(job_id, ev.seq)
-        elif ev.action == "network.created":
+                self.subjects["job"].setdefault(job_id, seq)
+        elif action == "network.created":
             self.networks.add(sid)
 
 
@@ -220,8 +232,7 @@ def _job(c: _Check, job: Any, events: _Events) -> None:
     elif uploads[0].details.get("job_id") != job.id:
         c.add(f"{where}: the session.uploaded event ({uploads[0].seq}) of its session names "
               f"job {uploads[0].details.get('job_id')!r}")
-    outcomes = [e.action for e in events.jobs.get(job.id, []) if e.action in _OUTCOMES]
-    last = outcomes[-1] if outcomes else None
+    last = events.outcomes.get(job.id)
     expected = {"succeeded": "job.succeeded", "failed": "job.failed"}.get(job.status)
     if last != expected:
         c.add(f"{where}: status is {job.status}, its last outcome event is "

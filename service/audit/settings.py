@@ -52,9 +52,17 @@ class AuditSettings(BaseSettings):
                                   "approval / activation and its audit event, seconds.")
 
 
+_ENV = tuple(f"LVMCAL_AUDIT_{name.upper()}" for name in AuditSettings.model_fields)
+
+
 def audit_settings() -> AuditSettings:
-    """The audit settings as the environment says now (not cached: cheap, and tests change
-    the data directory between tests)."""
+    """The audit settings as the environment says now (cached per value of the variables,
+    so a test or a process that changes them gets the new ones)."""
+    return _settings(tuple(os.environ.get(k) for k in _ENV))
+
+
+@lru_cache(maxsize=8)
+def _settings(_env: tuple[str | None, ...]) -> AuditSettings:
     return AuditSettings()
 
 

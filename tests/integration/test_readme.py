@@ -176,6 +176,17 @@ def _check_outcomes(c: httpx.Client, out: str, err: str, files: Path) -> None:
     assert _check(rep, "parameter_sigmas")["status"] == "pass"
     assert rep["verdict"]["status"] == "pass" and not rep["verdict"]["warnings"], rep["verdict"]
 
+    # exports of the measurement and of version 1
+    assert "row,point_id,status,x_mm,y_mm,z_mm\n1,TB1,ok,600.0118562638129," \
+        "700.0233873987655,1500.0146268977342\n" in out, tail
+    qif = (files / "jig.qif").read_text()
+    assert qif.startswith("<?xml") and 'versionQIF="3.0.0"' in qif and "TB1" in qif, qif[:300]
+    stations = out[out.index("station_id,role,x_mm"):].splitlines()[:6]
+    assert stations[1].startswith("B1,station,0.0,0.0,0.0,,,"), stations
+    assert [line.split(",")[:2] for line in stations[1:]] == [
+        ["B1", "station"], ["B2", "station"], ["B3", "station"], ["B4", "station"],
+        ["P0", "home"]], stations
+
     # cell 8: FAIL, refused, then approved and activated with the override
     assert "exit 1: verdict FAIL" in out, tail
     assert "problems/verdict_not_pass" in out, tail

@@ -104,8 +104,10 @@ class Provenance(_Model):
         None, description="Calibration jobs (JSON report): the version the job created (id, "
                           "number), named when the result is stored.")
     audit: dict[str, Any] | None = Field(
-        None, description="Audit chain head (seq, hash) read when the report was built, or "
-                          "{'available': false, 'reason': ...}.")
+        None, description="Audit chain head (seq, hash) read when the report was built, with "
+                          "its signed checkpoint (at, key_id, alg, signature: HMAC-SHA256 "
+                          "with the audit key; lvmcal audit-verify --checkpoint checks a "
+                          "saved one), or {'available': false, 'reason': ...}.")
     instruments: list[dict[str, Any]] = Field(default_factory=list)
     reference_artefacts: list[dict[str, Any]] = Field(default_factory=list)
     generated_at: str

@@ -4,7 +4,8 @@
     lvmcal api              API only (distributed: behind a load balancer)
     lvmcal worker           embedded runner (polls the database; --role jobs|reports|all)
     lvmcal migrate          alembic upgrade head
-    lvmcal audit-verify     verify the audit hash chain, print its head
+    lvmcal audit-verify     verify the audit chain (links, head, checkpoints, records)
+    lvmcal audit-checkpoint a signed checkpoint of the chain head (keep it off the DB host)
     lvmcal replay NETWORK   recompute every calibration version from its stored session
     lvmcal submit FILE      upload a session JSON, wait, print the result summary and the
                             QA verdict; exit 1 if refused, the job failed or its verdict is
@@ -138,24 +139,6 @@ def _worker(args) -> int:
 
     EmbeddedRunner(role=args.role).run_forever()
     return 0
-
-
-def _audit_verify(args) -> int:
-    from service.audit import verify_chain
-    from service.db.engine import unit_of_work
-
-    with unit_of_work() as db:
-        res = verify_chain(db)
-        out = {"valid": res.valid, "events": res.events, "head_hash": res.head_hash,
-               "problems": list(res.problems)}
-        if getattr(args, "versions", False):
-            from service.registry.versions import verify_all_versions
-
-            out["versions_checked"], problems = verify_all_versions(db)
-            out["problems"] += problems
-            out["valid"] = not out["problems"]
-    print(json.dumps(out, indent=2))
-    return 0 if out["valid"] else 1
 
 
 def _replay(args) -> int:
@@ -354,6 +337,8 @@ def _iso_time(text: str) -> datetime:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from service.audit.cli import add_checkpoint_parser, add_verify_arguments
+
     """The ``lvmcal`` command line (also checked against docker-compose.yml by a test)."""
     p = argparse.ArgumentParser(prog="lvmcal", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -378,6 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("audit-verify")
     sp.add_argument("--versions", action="store_true",
                     help="also re-hash every calibration version's content and covariance")
+    add_verify_arguments(sp)  # --checkpoint FILE (repeatable)
+    add_checkpoint_parser(sub)  # lvmcal audit-checkpoint [--out FILE]
     sp = sub.add_parser("replay", help="recompute every calibration version of a network")
     sp.add_argument("network")
     sp = sub.add_parser("submit", help="upload a session, wait for its job, print the "
@@ -415,17 +402,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from service.audit import cli as audit_cli
     from service.logging import configure_logging
 
     args = build_parser().parse_args(argv)
-    if args.cmd in ("submit", "keys"):  # a person at a terminal: only problems, readable
-        configure_logging(json=False, level="WARNING")
+    if args.cmd in ("submit", "keys", "audit-verify", "audit-checkpoint"):
+        configure_logging(json=False, level="WARNING")  # a person at a terminal: problems
     else:  # servers and workers: one JSON object per line (LVMCAL_LOG_FORMAT=console)
         configure_logging()
     if args.cmd == "migrate":
         migrate()
         return 0
-    return {"serve": _serve, "api": _api, "worker": _worker, "audit-verify": _audit_verify,
+    return {"serve": _serve, "api": _api, "worker": _worker,
+            "audit-verify": audit_cli.verify_command,
+            "audit-checkpoint": audit_cli.checkpoint_command,
             "replay": _replay, "submit": _submit, "keys": _keys}[args.cmd](args)
 
 

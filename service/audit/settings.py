@@ -26,6 +26,7 @@ import hmac
 import logging
 import os
 import secrets
+import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -128,15 +129,22 @@ def _key_from_text(text: str, source: str) -> AuditKey:
 
 
 def _create_key_file(path: Path) -> None:
-    """Write a new random key to ``path`` (mode 0600); a concurrent creator wins the race
-    and its key is used (O_EXCL)."""
+    """Write a new random key to ``path`` (mode 0600) atomically: the key is written to a
+    private temporary file that is then hard-linked into place, so a concurrent creator
+    either wins (its key is used) or sees a complete file, never an empty one."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".audit-key-", dir=path.parent)  # mode 0600
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:
-        return
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32) + "\n")
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return
+    finally:
+        os.unlink(tmp)
     log.warning("created a new audit key in %s (mode 0600): keep it outside the database and "
                 "back it up; every process that writes audit events needs the same key", path)
 

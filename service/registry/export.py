@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 
 from service.audit import link_kind, load_key
 from service.audit.chain import GENESIS, KEYED, MISMATCH, UNCHECKED, UNKEYED
+from service.audit.checkpoint import report_head
 from service.db.models import (
     Artifact,
     AuditEvent,
@@ -246,14 +247,12 @@ def version_report_inputs(db: Session, v: CalibrationVersion) -> dict[str, Any]:
     history = [version_dict(h) for h in versions_with_covariance(db, v.network_id)
                if h.kind == v.kind and h.number <= v.number]
     net = db.get(Network, v.network_id)
-    head = chain_head(db)
     this = version_dict(v)
     this["inputs"] = [_session_meta(db, i) for i in v.inputs]
     return {"version": this, "history": history,
             "network": {"id": net.id, "name": net.name, "kind": net.kind,
                         "tolerances": net.tolerances, "instruments": net.instruments},
-            "audit": {"available": True, "seq": int(head.seq), "hash": head.hash,
-                      "verified": False}}
+            "audit": report_head(db)}
 
 
 def versions_missing_reports(db: Session, older_than: datetime, limit: int = 10) -> list[str]:

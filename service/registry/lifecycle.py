@@ -137,7 +137,8 @@ def approve(db: Session, network_id: str, number: int, actor: Actor, meaning: st
     v.status_changed_at, v.status_changed_by = now, actor.name
     db.flush()
     _audit(db, v, actor.name, "approved", before,
-           {"meaning": meaning, "qa_verdict": v.qa_verdict, "override": forced})
+           {"meaning": meaning, "qa_verdict": v.qa_verdict, "override": forced,
+            "reviewed_at": v.reviewed_at.isoformat()})  # verification compares exactly
     return TransitionResult(v)
 
 
@@ -193,7 +194,8 @@ def activate(db: Session, network_id: str, number: int, actor: Actor,
     db.flush()
     _audit(db, v, actor.name, "activated", before,
            {"reason": reason, "supersedes": previous.number if previous else None,
-            "qa_verdict": v.qa_verdict, "override": forced})
+            "qa_verdict": v.qa_verdict, "override": forced,
+            "activated_at": v.activated_at.isoformat()})
     return TransitionResult(v, previous)
 
 

@@ -110,17 +110,12 @@ def read_audit_head(db: Any = None) -> dict[str, Any]:
     every transaction begins IMMEDIATE, so a second transaction of the same process would
     wait for the request's lock until the busy timeout (30 s)."""
     try:
-        from sqlalchemy import select
 
+        from service.audit.checkpoint import report_head
         from service.db.engine import unit_of_work
-        from service.db.models import AuditHead
 
-        def read(s) -> dict[str, Any]:
-            head = s.execute(select(AuditHead).where(AuditHead.id == 1)).scalar_one_or_none()
-            if head is None:
-                return {"available": False, "reason": "audit head row missing"}
-            return {"available": True, "seq": int(head.seq), "hash": head.hash,
-                    "read_at": _now(), "verified": False}
+        def read(s) -> dict[str, Any]:  # the head and its signed checkpoint
+            return report_head(s)
 
         if db is not None:
             return read(db)

@@ -1,29 +1,46 @@
 # Distributed deployment: API, scalable Celery workers, PostgreSQL, Redis, a migration step.
+#   mkdir -p secrets && openssl rand -hex 32 > secrets/lvmcal_audit_key
 #   docker compose run --rm migrate
 #   docker compose run --rm api lvmcal keys create --site plant-1 --name admin --role admin
 #       (prints the first admin key once; the API refuses to listen on 0.0.0.0 without keys)
 #   docker compose up -d --scale worker=4
 # More keys: POST /v1/keys with the admin key ({"name": "mes-cell-7", "roles": ["submitter"]}).
 # The commands are the same ones the tests use (lvmcal migrate / api, celery ... worker).
+# Database roles (deploy/postgres/roles.sql, docs/audit.md): `migrate` runs as lvmcal_owner,
+# which owns the tables and their triggers; API and workers connect as lvmcal_app, which
+# reads and writes rows only (no DELETE / TRUNCATE, owns nothing, cannot disable a trigger).
+# The audit key signs the audit chain and lives outside the database: create it once with
+#   mkdir -p secrets && openssl rand -hex 32 > secrets/lvmcal_audit_key
+# Checkpoints of the chain head go to the `checkpoints` volume; copy them off this host.
+x-app-env: &app-env
+  LVMCAL_DATABASE_URL: postgresql+psycopg://lvmcal_app:lvmcal_app@postgres:5432/lvmcal
+  LVMCAL_BROKER_URL: redis://redis:6379/0
+  LVMCAL_JOB_TIME_LIMIT_S: "600"
+  LVMCAL_AUDIT_KEY_FILE: /run/secrets/lvmcal_audit_key
+  LVMCAL_AUDIT_KEY_CREATE: "false"
+  LVMCAL_AUDIT_CHECKPOINT_DIR: /var/lib/lvmcal/audit-checkpoints
+
 x-app: &app
   build: .
   image: lvmcal:latest
-  environment:
-    LVMCAL_DATABASE_URL: postgresql+psycopg://lvmcal:lvmcal@postgres:5432/lvmcal
-    LVMCAL_BROKER_URL: redis://redis:6379/0
-    LVMCAL_JOB_TIME_LIMIT_S: "600"
+  environment: *app-env
+  secrets: [lvmcal_audit_key]
+  volumes: ["checkpoints:/var/lib/lvmcal/audit-checkpoints"]
   restart: unless-stopped
 
 services:
   postgres:
     image: postgres:15
     environment:
-      POSTGRES_USER: lvmcal
-      POSTGRES_PASSWORD: lvmcal
+      POSTGRES_USER: postgres           # superuser: first start only (runs roles.sql)
+      POSTGRES_PASSWORD: postgres
       POSTGRES_DB: lvmcal
-    volumes: ["pgdata:/var/lib/postgresql/data"]
+    volumes:
+      - "pgdata:/var/lib/postgresql/data"
+      - "./deploy/postgres/roles.sql:/docker-entrypoint-initdb.d/10-roles.sql:ro"
     healthcheck:
-      test: ["CMD-SHELL", "pg_isready -U lvmcal -d lvmcal"]
+      # over TCP: the image's init server (running roles.sql) listens on the socket only
+      test: ["CMD-SHELL", "pg_isready -h 127.0.0.1 -U postgres -d lvmcal"]
       interval: 5s
       timeout: 3s
       retries: 20
@@ -40,6 +57,10 @@ services:
 
   migrate:
     <<: *app
+    environment:
+      <<: *app-env
+      LVMCAL_DATABASE_URL: postgresql+psycopg://lvmcal_owner:lvmcal_owner@postgres:5432/lvmcal
+      LVMCAL_DB_APP_ROLE: lvmcal_app      # granted rows-only access by the migrations
     command: ["lvmcal", "migrate"]
     restart: "no"
     depends_on:
@@ -76,3 +97,8 @@ services:
 volumes:
   pgdata:
   redisdata:
+  checkpoints:
+
+secrets:
+  lvmcal_audit_key:
+    file: ./secrets/lvmcal_audit_key

@@ -303,5 +303,34 @@ class ApiKey(Base):
     revoked_by: Mapped[str | None] = mapped_column(String(200))
 
 
+
+RUNNER_KINDS = ("embedded", "celery")
+RUNNER_ROLES = ("jobs", "reports", "all")
+
+
+class Runner(Base):
+    """A worker process that is (or was) running: its heartbeat, refreshed every
+    ``heartbeat_s`` from a thread of the process (:mod:`workers.heartbeat`; migration 0009).
+    Readiness needs a job runner (role jobs or all) that beat within ``stale_after_s``. A
+    runner that exits cleanly deletes its row (or marks it stopped); a killed one leaves a
+    stale row, pruned after an hour by the next runner that starts."""
+
+    __tablename__ = "runners"
+
+    id: Mapped[str] = mapped_column(String(200), primary_key=True)  # embedded:host:pid ...
+    kind: Mapped[str] = mapped_column(String(16))  # embedded | celery
+    role: Mapped[str] = mapped_column(String(16))  # jobs | reports | all
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    stopped_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+    __table_args__ = (
+        CheckConstraint("kind IN ('embedded', 'celery')", name="kind"),
+        CheckConstraint("role IN ('jobs', 'reports', 'all')", name="role"),
+        Index("ix_runners_role_heartbeat_at", "role", "heartbeat_at"),
+    )
+
 # webhook subscriptions and deliveries (their own module; part of the same metadata)
 from service.db import webhook_models as _webhook_models  # noqa: E402,F401

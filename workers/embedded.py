@@ -6,7 +6,9 @@ Jobs come first; when none waits, the runner sends due webhook deliveries
 
 Several runners (processes, machines sharing the database) can poll at once: a job is
 claimed by a conditional update, so each runs exactly once. The time limit is enforced
-with SIGALRM; SIGTERM lets the current job finish, then the runner exits.
+with SIGALRM; SIGTERM lets the current job finish, then the runner exits. The runner's row in
+the ``runners`` table is its heartbeat (:mod:`workers.heartbeat`), refreshed by a thread
+while a job runs too; readiness needs one (``lvmcal serve`` restarts a runner that dies).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from service.usecases.jobs import (
 )
 from service.usecases.reports import render_due_reports
 from service.webhooks.delivery import deliver_due
+from workers.heartbeat import RunnerHeartbeat
 
 log = logging.getLogger(__name__)
 
@@ -97,16 +100,28 @@ class EmbeddedRunner:
         log.info("embedded runner %s (%s) polling %s", self.name, self.role, url)
         if self.role != "jobs":
             warm_up()  # one-off rendering costs paid before the first report (bench/README.md)
-        while not self.stopping:
-            try:
-                # jobs first; due webhook deliveries and documents (HTML / PDF) when no
-                # job waits; then version reports to bring up to their versions' state
-                if self.role != "reports" and self.run_once():
-                    continue
-                if self.role != "jobs" and (deliver_due(self.name, 1) or render_due_reports()
-                                            or backfill_version_reports()):
-                    continue
-                time.sleep(idle)
-            except Exception:
-                log.exception("runner pass failed; retrying")
-                time.sleep(1.0)
+        if self.stopping:  # stopped before the first pass: nothing to announce
+            return
+        # the runners table says this process is alive (readiness), also during a long job
+        beat = RunnerHeartbeat("embedded", self.role, self.name).start()
+        try:
+            while not self.stopping:
+                beat.tick()
+                try:
+                    with beat.busy():
+                        worked = self._pass()
+                    if not worked:
+                        time.sleep(idle)
+                except Exception:
+                    log.exception("runner pass failed; retrying")
+                    time.sleep(1.0)
+        finally:
+            beat.stop()
+
+    def _pass(self) -> bool:
+        """One pass: jobs first; due webhook deliveries and documents (HTML / PDF) when no
+        job waits; then version reports to bring up to their versions' state."""
+        if self.role != "reports" and self.run_once():
+            return True
+        return bool(self.role != "jobs" and (deliver_due(self.name, 1) or render_due_reports()
+                                             or backfill_version_reports()))

@@ -160,7 +160,7 @@ def _file_checks(settings: Settings, floor: int) -> dict[str, str]:
         return {}
     dirs = _directories(settings)
     writable = [r for r in map(_probe_write, dirs) if r != OK]
-    space = [r for r in (_disk_space(d, floor) for d in dirs) if r != OK]
+    space = [r for r in (_disk_space(d, floor) for d in dirs if d.is_dir()) if r != OK]
     return {"data_dir": writable[0] if writable else OK,
             "disk_space": space[0] if space else OK}
 

@@ -29,6 +29,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from collections.abc import Mapping
@@ -80,45 +81,183 @@ def _bind_refused(args) -> bool:
     return why is not None
 
 
+def settings_problem() -> str | None:
+    """Why the service's settings cannot be used (one line), or None: every LVMCAL_*
+    variable parses, the database URL parses, and the timings are consistent. Checked
+    before ``serve`` / ``api`` / ``worker`` start instead of on the first request."""
+    from pydantic import ValidationError
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    from service.api.routes.health import readiness_settings
+    from service.audit.settings import audit_settings
+    from service.settings import get_settings
+    from service.webhooks.settings import webhook_settings
+    from workers.heartbeat import runner_settings
+
+    built = (get_settings, readiness_settings, webhook_settings, runner_settings)
+    for cached in built:
+        cached.cache_clear()  # read the environment as it is now
+    prefixes = ("LVMCAL_", "LVMCAL_READY_", "LVMCAL_WEBHOOK_", "LVMCAL_RUNNER_",
+                "LVMCAL_AUDIT_")
+    for make, prefix in zip((*built, audit_settings), prefixes, strict=True):
+        try:
+            make()
+        except ValidationError as exc:
+            return "; ".join(
+                f"{prefix}{'_'.join(map(str, e['loc'])).upper()}={e.get('input')!r}: "
+                f"{e['msg']}" for e in exc.errors())
+    s = get_settings()
+    try:
+        make_url(s.sqlalchemy_url)
+    except ArgumentError as exc:
+        return f"LVMCAL_DATABASE_URL cannot be parsed as a database URL ({exc})"
+    for name in ("heartbeat_s", "stale_after_s", "job_time_limit_s", "poll_interval_s",
+                 "reconcile_every_s", "requeue_after_s"):
+        if not getattr(s, name) > 0:
+            return f"LVMCAL_{name.upper()}={getattr(s, name)!r}: must be above 0"
+    if s.stale_after_s <= s.heartbeat_s:
+        return (f"LVMCAL_STALE_AFTER_S={s.stale_after_s:g} must be above LVMCAL_HEARTBEAT_S="
+                f"{s.heartbeat_s:g} (a runner beats several times before it is stale)")
+    return None
+
+
+def _settings_refused(args) -> bool:
+    """Print why the settings cannot be used and return True (exit 2 at start-up)."""
+    why = settings_problem()
+    if why:
+        print(f"lvmcal {args.cmd}: invalid settings: {why}", file=sys.stderr)
+    return why is not None
+
+
+class RunnerSupervisor:
+    """Starts the runner processes of ``lvmcal serve`` and restarts one that exits, for
+    whatever reason, after a back-off (``backoff[0]`` s doubling to ``backoff[1]``, back to
+    the first after it stayed up ``steady_s``); stops them all on :meth:`stop`.
+
+    A thread of its own, beside uvicorn's loop in the main thread, watches them; it also
+    starts them (Linux's parent-death signal belongs to the thread that forked: the
+    runners get SIGTERM when this thread ends, which is after it stopped them)."""
+
+    def __init__(self, commands: Mapping[str, list[str]], *, backoff=(1.0, 30.0),
+                 steady_s: float = 60.0, poll_s: float = 0.2, spawn=None):
+        self.commands = dict(commands)
+        self.backoff, self.steady_s, self.poll_s = backoff, steady_s, poll_s
+        self.spawn = spawn or (lambda cmd: subprocess.Popen(cmd, preexec_fn=_die_with_parent))
+        self.procs: dict[str, subprocess.Popen | None] = dict.fromkeys(self.commands)
+        self.restarts: dict[str, int] = dict.fromkeys(self.commands, 0)
+        self._log = logging.getLogger("service.cli.supervisor")
+        self._stop = threading.Event()
+        self._started = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="runner-supervisor",
+                                        daemon=True)
+
+    def start(self) -> RunnerSupervisor:
+        self._thread.start()
+        self._started.wait(60)
+        return self
+
+    def _launch(self, name: str) -> bool:
+        try:
+            self.procs[name] = p = self.spawn(self.commands[name])
+        except OSError:
+            self._log.exception("runner %s could not be started", name)
+            return False
+        self._log.info("runner %s started (pid %s)", name, p.pid)
+        return True
+
+    def _run(self) -> None:
+        first = self.backoff[0]
+        delay = dict.fromkeys(self.commands, first)
+        up_since = dict.fromkeys(self.commands, time.monotonic())
+        due: dict[str, float | None] = {}
+        for name in self.commands:
+            due[name] = None if self._launch(name) else time.monotonic() + first
+        self._started.set()
+        try:
+            while not self._stop.wait(self.poll_s):
+                now = time.monotonic()
+                for name, p in self.procs.items():
+                    if due[name] is not None:
+                        if now >= due[name]:
+                            self.restarts[name] += 1
+                            up_since[name] = now
+                            due[name] = None if self._launch(name) else now + delay[name]
+                        continue
+                    code = p.poll()
+                    if code is None:
+                        continue
+                    if now - up_since[name] >= self.steady_s:
+                        delay[name] = first  # it had been running well: a fresh start
+                    self._log.warning("runner %s (pid %s) exited with code %s; restarting in "
+                                      "%g s", name, p.pid, code, delay[name])
+                    due[name] = now + delay[name]
+                    delay[name] = min(2 * delay[name], self.backoff[1])
+        finally:
+            self._terminate()
+
+    def _terminate(self) -> None:
+        running = [p for p in self.procs.values() if p is not None and p.poll() is None]
+        for p in running:
+            p.terminate()
+        for p in running:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+    def stop(self) -> None:
+        """Stop watching, then stop every runner (SIGTERM; SIGKILL after 30 s)."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+
+def runner_commands(workers: int, distributed: bool) -> dict[str, list[str]]:
+    """name -> command of the runners ``lvmcal serve`` starts: N job runners and one more
+    for the documents (HTML / PDF), so a job never waits behind a report."""
+    if distributed:
+        # -I workers.heartbeat: the worker's main process beats in the runners table
+        celery = [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
+                  "-I", "workers.heartbeat", "--loglevel", "INFO", "--concurrency", "1", "-Q"]
+        cmds = {f"jobs-{i + 1}": [*celery, "lvmcal", "-n", f"jobs{i + 1}.{os.getpid()}@%h"]
+                for i in range(workers)}
+        cmds["reports"] = [*celery, "lvmcal.reports", "-n", f"reports.{os.getpid()}@%h"]
+    else:
+        runner = [sys.executable, "-m", "service.cli", "worker", "--role"]
+        cmds = {f"jobs-{i + 1}": [*runner, "jobs"] for i in range(workers)}
+        cmds["reports"] = [*runner, "reports"]
+    return cmds
+
+
 def _serve(args) -> int:
+    if _settings_refused(args):
+        return 2
     migrate()
     if _bind_refused(args):
         return 2
     # uvicorn restores this handler and re-raises SIGTERM after its graceful shutdown:
     # turning it into SystemExit lets the finally block below stop the workers.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    workers = []
+    supervisor = None
     if not args.no_worker:
         from service.settings import get_settings
+        from workers.heartbeat import runner_settings
 
-        # N job runners and one more for the documents (HTML / PDF), so a job never waits
-        # behind a report
-        if get_settings().distributed:
-            celery = [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker",
-                      "--loglevel", "INFO", "--concurrency", "1", "-Q"]
-            jobs_cmds = [[*celery, "lvmcal", "-n", f"jobs{i + 1}.{os.getpid()}@%h"]
-                         for i in range(args.workers)]
-            reports_cmd = [*celery, "lvmcal.reports", "-n", f"reports.{os.getpid()}@%h"]
-        else:
-            runner = [sys.executable, "-m", "service.cli", "worker", "--role"]
-            jobs_cmds = [[*runner, "jobs"]] * args.workers
-            reports_cmd = [*runner, "reports"]
-        workers = [subprocess.Popen(cmd, preexec_fn=_die_with_parent)
-                   for cmd in [*jobs_cmds, reports_cmd]]
+        rs = runner_settings()
+        supervisor = RunnerSupervisor(
+            runner_commands(args.workers, get_settings().distributed),
+            backoff=(rs.restart_backoff_s, rs.restart_backoff_max_s),
+            steady_s=rs.steady_s).start()
     try:
         return _run_api(args)
     finally:
-        for w in workers:
-            w.terminate()
-        for w in workers:
-            try:
-                w.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                w.kill()
+        if supervisor is not None:
+            supervisor.stop()
 
 
 def _api(args) -> int:
-    if _bind_refused(args):
+    if _settings_refused(args) or _bind_refused(args):
         return 2
     return _run_api(args)
 
@@ -135,6 +274,8 @@ def _run_api(args) -> int:
 
 
 def _worker(args) -> int:
+    if _settings_refused(args):
+        return 2
     from workers.embedded import EmbeddedRunner
 
     EmbeddedRunner(role=args.role).run_forever()

@@ -22,7 +22,10 @@ import threading
 import time
 from contextlib import contextmanager
 from datetime import timedelta
+from functools import lru_cache
 
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy import Engine, delete, insert, update
 from sqlalchemy.pool import NullPool
 
@@ -33,6 +36,23 @@ log = logging.getLogger(__name__)
 
 #: rows silent this long are deleted by the next runner that registers (seconds)
 PRUNE_AFTER_S = 3600.0
+
+
+class RunnerSettings(BaseSettings):
+    """How ``lvmcal serve`` restarts a runner process that exited (prefix LVMCAL_RUNNER_)."""
+
+    model_config = SettingsConfigDict(env_prefix="LVMCAL_RUNNER_", extra="ignore")
+
+    restart_backoff_s: float = Field(1.0, gt=0, description="Wait before the first restart.")
+    restart_backoff_max_s: float = Field(30.0, gt=0, description="Longest wait (doubling).")
+    steady_s: float = Field(60.0, gt=0, description="A runner up this long starts again "
+                            "from the first wait when it dies.")
+
+
+@lru_cache
+def runner_settings() -> RunnerSettings:
+    """The supervision settings (cached; tests clear the cache to change them)."""
+    return RunnerSettings()
 
 
 def _private_engine() -> Engine:
@@ -97,12 +117,18 @@ class RunnerHeartbeat:
 
         return get_engine().begin()
 
-    def beat(self) -> None:
-        """Upsert this runner's row (portable: UPDATE, INSERT when it is not there)."""
+    def beat(self, first: bool = False) -> None:
+        """Upsert this runner's row (portable: UPDATE, INSERT when it is not there);
+        ``first``: (re)started now, by this process (a restarted Celery worker keeps its
+        node name, so its row)."""
         now = utcnow()
+        values = dict(heartbeat_at=now, stopped_at=None)
+        if first:
+            values.update(kind=self.kind, role=self.role, host=self.host, pid=self.pid,
+                          started_at=now)
         with self._connect() as conn:
             hit = conn.execute(update(Runner).where(Runner.id == self.name)
-                               .values(heartbeat_at=now, stopped_at=None)).rowcount
+                               .values(**values)).rowcount
             if not hit:
                 conn.execute(insert(Runner).values(
                     id=self.name, kind=self.kind, role=self.role, host=self.host,
@@ -129,7 +155,7 @@ class RunnerHeartbeat:
         """Register (one beat now; the thread retries if the database refuses it) and
         beat from a daemon thread."""
         try:
-            self.beat()
+            self.beat(first=True)
             self._prune()
         except Exception:  # database away (retried) or a role without DELETE (rows go stale)
             log.warning("runner %s: first heartbeat or pruning failed", self.name,
@@ -195,3 +221,16 @@ def stop_celery_heartbeat(**_kwargs) -> None:
     if _celery_beat is not None:
         _celery_beat.stop()
         _celery_beat = None
+
+
+def connect_celery_signals() -> None:
+    """Beat from a Celery worker's main process: ``worker_ready`` starts, ``worker_shutdown``
+    stops. Done on import, so ``celery worker -I workers.heartbeat`` (``lvmcal serve``) or
+    importing this module from the Celery app is enough (connecting twice is a no-op)."""
+    from celery.signals import worker_ready, worker_shutdown
+
+    worker_ready.connect(start_celery_heartbeat, weak=False)
+    worker_shutdown.connect(stop_celery_heartbeat, weak=False)
+
+
+connect_celery_signals()

@@ -29,6 +29,13 @@ class Settings(BaseSettings):
     stale_after_s: float = Field(20.0, description="A running job silent this long is reclaimable.")
     requeue_after_s: float = Field(30.0, description="Re-send a job still queued this long.")
     reconcile_every_s: float = Field(5.0, description="Reconciler period, seconds.")
+    republish_after_s: float | None = Field(
+        None, gt=0, description="Distributed: the reconciler re-sends a queued job at most "
+        "once per this many seconds (its visibility window; default the broker's "
+        "visibility timeout, 2 x job_time_limit_s + 300), and at once after a broker restart.")
+    publish_timeout_s: float = Field(
+        1.0, gt=0, description="Distributed: connect / socket timeout of one publish to the "
+        "broker (no retries; an unsent job is sent later by the reconciler).")
     max_queued_jobs: int = Field(
         5000, ge=0, description="Back-pressure: uploads answer 503 queue_full with Retry-After "
         "while this many jobs are queued (0 = no limit).")

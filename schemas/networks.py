@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, Field
 
-from schemas.common import Identifier, Instrument, PositiveFinite, Strict
+from schemas.common import Identifier, Instrument, MultiLine, PositiveFinite, SingleLine, Strict
 
 
 class Tolerances(Strict):
@@ -30,9 +30,9 @@ class Tolerances(Strict):
 
 class NetworkCreate(Strict):
     id: Identifier
-    name: str = Field(min_length=1, max_length=200)
+    name: SingleLine = Field(min_length=1, max_length=200)
     kind: Literal["multilateration", "wmps"]
-    description: str | None = Field(None, max_length=4000)
+    description: MultiLine | None = Field(None, max_length=4000)
     instruments: list[Instrument] = Field(default_factory=list, max_length=1000)
     tolerances: Tolerances = Tolerances()
 

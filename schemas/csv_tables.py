@@ -68,7 +68,9 @@ JSON without a row is ``missing_row``. Reference receivers' repeated scans stay 
 Errors
 ------
 :class:`TableError` carries a list of ``{"field", "reason", "message"}`` dicts (the shape
-of the API's problem ``errors[]``), at most :data:`MAX_ERRORS`. CSV fields are named
+of the API's problem ``errors[]``), at most :data:`MAX_ERRORS` (100), and the count of all
+the errors found (``total``: every cell of a table is checked, so ``more_errors`` says how
+many were not listed, see :meth:`TableError.problem_errors`). CSV fields are named
 ``<part>.csv: row 7, column B3`` (a cell), ``<part>.csv: row 7`` (a row),
 ``<part>.csv: column B3`` (a missing column) or ``<part>.csv`` (the file); multipart-level
 fields are ``Content-Type``, ``body``, ``session`` or a part's name. Reasons:
@@ -78,7 +80,12 @@ fields are ``Content-Type``, ``body``, ``session`` or a part's name. Reasons:
 ``duplicate_label``, ``label_mismatch``, ``invalid_id``, ``missing_row``, ``duplicate_table``,
 ``not_utf8``, ``malformed_csv``, ``unsupported_charset``, ``unsupported_media_type``,
 ``unsupported_encoding``, ``missing_boundary``, ``malformed_multipart``, ``unknown_part``,
-``duplicate_part``, ``missing_part``, ``too_many_parts``, ``json_invalid``.
+``duplicate_part``, ``missing_part``, ``too_many_parts``, ``json_invalid``, ``too_deep`` /
+``too_many_keys`` (the session JSON nested deeper than 64 levels or an object with more
+than 256 keys, checked before it is parsed: :func:`schemas.budgets.json_structure_error`),
+``too_many_cells`` (a table of more than :data:`schemas.budgets.MAX_CELLS` readings,
+refused before its cells are converted). A CSV part has no nesting: lines are split and
+fields read one line at a time, whatever the content.
 
 Where the JSON does not say where a table goes (``kind`` unknown, ``data`` or the station /
 transmitter / receiver lists missing, malformed or with repeated ids) the table is not
@@ -100,9 +107,10 @@ from typing import Any
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
+from schemas.budgets import MAX_CELLS, MAX_ERRORS, json_structure_error, more_errors
+
 MULTIPART = "multipart/form-data"
 MAX_PARTS = 16
-MAX_ERRORS = 50
 MAX_BOUNDARY = 70
 CSV_MEDIA_TYPES = frozenset({"", "text/csv", "text/plain", "application/vnd.ms-excel",
                              "application/octet-stream"})
@@ -145,11 +153,27 @@ TABLES: dict[str, dict[str, TableSpec]] = {
 
 
 class TableError(ValueError):
-    """An upload whose multipart envelope or CSV tables are invalid (-> 422 problem)."""
+    """An upload whose multipart envelope or CSV tables are invalid (-> 422 problem).
 
-    def __init__(self, errors: list[dict[str, str]]):
+    ``errors``: the first :data:`MAX_ERRORS`; ``total``: how many were found in all."""
+
+    def __init__(self, errors: list[dict[str, str]], total: int | None = None):
         self.errors = errors[:MAX_ERRORS]
+        self.total = max(len(errors) if total is None else total, len(self.errors))
         super().__init__("; ".join(f"{e['field']}: {e['message']}" for e in self.errors[:5]))
+
+    def problem_errors(self) -> list[dict[str, str]]:
+        """The problem's ``errors[]``: the listed errors, then ``more_errors`` if some were
+        not listed."""
+        rest = self.total - len(self.errors)
+        return [*self.errors, more_errors(rest)] if rest > 0 else list(self.errors)
+
+
+def _show(text: str, quote: bool = True, limit: int = 40) -> str:
+    """A user's string in a message: quoted (repr) and cut at ``limit`` characters, so an
+    error list never repeats a long cell or header back at length."""
+    short = text if len(text) <= limit else text[:limit] + "..."
+    return repr(short) if quote else short
 
 
 def _error(field_: str, reason: str, message: str) -> TableError:
@@ -157,18 +181,30 @@ def _error(field_: str, reason: str, message: str) -> TableError:
 
 
 class _Collector:
-    """Gathers errors (up to MAX_ERRORS) so one upload reports all its bad cells at once."""
+    """Gathers errors (the first MAX_ERRORS, and the count of all) so one upload reports
+    its bad cells at once without building millions of messages."""
 
     def __init__(self) -> None:
         self.errors: list[dict[str, str]] = []
+        self.total = 0
 
     def add(self, field_: str, reason: str, message: str) -> None:
+        self.total += 1
         if len(self.errors) < MAX_ERRORS:
             self.errors.append({"field": field_, "reason": reason, "message": message})
 
+    def full(self) -> bool:
+        """Whether further errors are only counted (their messages need not be built)."""
+        return len(self.errors) >= MAX_ERRORS
+
+    def absorb(self, exc: TableError) -> None:
+        for e in exc.errors:
+            self.add(e["field"], e["reason"], e["message"])
+        self.total += exc.total - len(exc.errors)
+
     def raise_if_any(self) -> None:
-        if self.errors:
-            raise TableError(self.errors)
+        if self.total:
+            raise TableError(self.errors, self.total)
 
 
 # --- multipart -------------------------------------------------------------------------------
@@ -259,7 +295,7 @@ def parse_multipart(body: bytes, content_type: str) -> list[Part]:
         cte = headers.get("content-transfer-encoding", "binary").lower()
         if cte not in _ENCODINGS:
             raise _error(name, "unsupported_encoding",
-                         f"Content-Transfer-Encoding {cte!r} is not supported; send the bytes")
+                         f"Content-Transfer-Encoding {_show(cte)} is not supported; send the bytes")
         media_type, params = _options(headers.get("content-type", ""))
         parts.append(Part(name=name, filename=dparams.get("filename"), media_type=media_type,
                           params=params, headers=headers, body=bytes(data)))
@@ -273,7 +309,7 @@ def _decode(part: Part, label: str) -> str:
     """Part body as text: strict UTF-8 with an optional BOM."""
     charset = part.params.get("charset", "utf-8").lower()
     if charset not in _CHARSETS:
-        raise _error(label, "unsupported_charset", f"charset {charset!r}; send UTF-8")
+        raise _error(label, "unsupported_charset", f"charset {_show(charset)}; send UTF-8")
     try:
         text = part.body.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -335,7 +371,7 @@ def _header(rows: list[tuple[int, list[str]]], label: str, first: str) -> tuple[
                      "fields must be separated by ',' (this looks like ';')")
     if header[0] != first:
         raise _error(f"{label}: row {number}, column 1", "bad_header",
-                     f"the first column must be named {first!r}, got {header[0]!r}")
+                     f"the first column must be named {first!r}, got {_show(header[0])}")
     return number, header
 
 
@@ -354,11 +390,11 @@ def _parse_table(text: str, label: str, first: str, columns: dict[str, int],
     positions: list[int] = []
     seen: dict[str, int] = {}
     for k, name in enumerate(header[1:], start=2):
-        where = f"{label}: row {hline}, column {name or k}"
+        where = f"{label}: row {hline}, column {_show(name, quote=False) or k}"
         if not name:
             errors.add(where, "bad_header", f"column {k} has no name")
         elif name in seen:
-            errors.add(where, "duplicate_column", f"column {name!r} appears twice")
+            errors.add(where, "duplicate_column", f"column {_show(name)} appears twice")
         elif name not in columns:
             errors.add(where, *describe(name))
         else:
@@ -368,12 +404,16 @@ def _parse_table(text: str, label: str, first: str, columns: dict[str, int],
         positions.append(-1)
     for name in columns:
         if name not in seen:
-            errors.add(f"{label}: column {name}", "missing_column",
-                       f"no column {name!r} in the header")
+            errors.add(f"{label}: column {_show(name, quote=False)}", "missing_column",
+                       f"no column {_show(name)} in the header")
     errors.raise_if_any()
 
-    table = _Table()
     width = len(columns)
+    if (len(rows) - 1) * width > MAX_CELLS:
+        raise _error(label, "too_many_cells",
+                     f"{len(rows) - 1:,} rows x {width} columns is more than {MAX_CELLS:,} "
+                     "readings in one table; split the session")
+    table = _Table()
     label_rows: dict[str, int] = {}
     for number, fields in rows[1:]:
         if len(fields) != len(header):
@@ -385,18 +425,21 @@ def _parse_table(text: str, label: str, first: str, columns: dict[str, int],
         if not name:
             errors.add(where, "missing_label", f"every row needs a {first}")
         elif name in label_rows:
-            errors.add(where, "duplicate_label", f"{name!r} is also on row {label_rows[name]}")
+            errors.add(where, "duplicate_label", f"{_show(name)} is also on row {label_rows[name]}")
         elif id_column and not _IDENTIFIER.fullmatch(name):
             errors.add(where, "invalid_id",
-                       f"{name!r} is not an id (1-64 of A-Z a-z 0-9 _ . : -)")
+                       f"{_show(name)} is not an id (1-64 of A-Z a-z 0-9 _ . : -)")
         else:
             label_rows[name] = number
         out: list[Any] = [None] * width
         for col, cell, pos in zip(header[1:], fields[1:], positions, strict=True):
             value = _number(cell)
             if isinstance(value, str):
-                errors.add(f"{label}: row {number}, column {col}", value,
-                           f"{cell!r} {_REASON_TEXT[value]}")
+                if errors.full():  # counted, not described
+                    errors.total += 1
+                else:
+                    errors.add(f"{label}: row {number}, column {_show(col, quote=False)}", value,
+                               f"{_show(cell)} {_REASON_TEXT[value]}")
             else:
                 out[pos] = value
         table.labels.append(name)
@@ -411,7 +454,7 @@ def _parse_table(text: str, label: str, first: str, columns: dict[str, int],
 def parse_lengths(text: str, station_ids: list[str], part: str = "lengths") -> _Table:
     """A lengths table: rows = targets, cells in the order of ``station_ids``."""
     def describe(name: str) -> tuple[str, str]:
-        return "unknown_station", f"{name!r} is not a station of this session"
+        return "unknown_station", f"{_show(name)} is not a station of this session"
 
     return _parse_table(text, f"{part}.csv", "target",
                         {s: i for i, s in enumerate(station_ids)}, describe)
@@ -425,10 +468,10 @@ def parse_angles(text: str, transmitter_ids: list[str], part: str = "angles") ->
     def describe(name: str) -> tuple[str, str]:
         tid, dot, _plane = name.rpartition(".")
         if not dot:
-            return "unknown_column", f"{name!r}: columns are <transmitter_id>.0 and .1"
+            return "unknown_column", f"{_show(name)}: columns are <transmitter_id>.0 and .1"
         if tid in known:
-            return "unknown_column", f"{name!r}: the plane must be .0 or .1"
-        return "unknown_transmitter", f"{tid!r} is not a transmitter of this session"
+            return "unknown_column", f"{_show(name)}: the plane must be .0 or .1"
+        return "unknown_transmitter", f"{_show(tid)} is not a transmitter of this session"
 
     return _parse_table(text, f"{part}.csv", "receiver_id", columns, describe, id_column=True)
 
@@ -458,7 +501,10 @@ def _session_json(part: Part) -> Any:
                      f"the session part must be application/json, got {part.media_type}")
     charset = part.params.get("charset", "utf-8").lower()
     if charset not in _CHARSETS:
-        raise _error("session", "unsupported_charset", f"charset {charset!r}; send UTF-8")
+        raise _error("session", "unsupported_charset", f"charset {_show(charset)}; send UTF-8")
+    structure = json_structure_error(part.body, "session")
+    if structure is not None:  # before json.loads, which would recurse
+        raise TableError([structure])
     try:
         return json.loads(part.body.decode("utf-8"))
     except UnicodeDecodeError:
@@ -486,7 +532,7 @@ def _merge_receivers(data: dict, table: _Table, errors: _Collector,
     for rid, (k, _r) in by_id.items():
         if rid not in rows:
             errors.add(label, "missing_row",
-                       f"receiver {rid!r} (data.receivers[{k}]) has no row")
+                       f"receiver {_show(rid)} (data.receivers[{k}]) has no row")
     out = []
     for rid, cells in zip(table.labels, table.cells, strict=True):
         angles = [[cells[2 * t], cells[2 * t + 1]] for t in range(len(cells) // 2)]
@@ -505,7 +551,8 @@ def compose_session(body: bytes, content_type: str) -> Any:
     by_name: dict[str, Part] = {}
     for p in parts:
         if p.name in by_name:
-            raise _error(p.name, "duplicate_part", f"part {p.name!r} is given twice")
+            raise _error(_show(p.name, quote=False), "duplicate_part",
+                         f"part {_show(p.name)} is given twice")
         by_name[p.name] = p
     if "session" not in by_name:
         raise _error("session", "missing_part", "the upload needs a 'session' part (JSON)")
@@ -517,8 +564,8 @@ def compose_session(body: bytes, content_type: str) -> Any:
     for name in by_name:
         if name not in specs:
             allowed = ", ".join(sorted(specs)) or "none"
-            raise _error(name, "unknown_part",
-                         f"a {kind} upload takes no part {name!r} (tables: {allowed})")
+            raise _error(_show(name, quote=False), "unknown_part",
+                         f"a {kind} upload takes no part {_show(name)} (tables: {allowed})")
     data = envelope.get("data")
     if not isinstance(data, dict):
         return envelope
@@ -541,8 +588,7 @@ def compose_session(body: bytes, content_type: str) -> Any:
             else:
                 table = parse_lengths(text, ids, name)
         except TableError as exc:
-            for e in exc.errors:
-                errors.add(e["field"], e["reason"], e["message"])
+            errors.absorb(exc)
             continue
         tables[name] = table
         if spec.target == "receivers":
@@ -556,6 +602,6 @@ def compose_session(body: bytes, content_type: str) -> Any:
                               tables["lengths"].labels, strict=False):
             if a != b:
                 errors.add(f"absolute.csv: row {line}, column target", "label_mismatch",
-                           f"target {a!r} where lengths.csv has {b!r} in the same row")
+                           f"target {_show(a)} where lengths.csv has {_show(b)} in the same row")
     errors.raise_if_any()
     return {**envelope, "data": composed}

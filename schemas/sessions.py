@@ -7,23 +7,106 @@ plane p (0 or 1) in the order of ``transmitters``. null = no reading.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from collections.abc import Callable
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import (
+    AfterValidator,
+    BeforeValidator,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
+from schemas import budgets
+from schemas.budgets import LIMITS, MAX_CELLS, MAX_COORDINATE, MAX_ERRORS
 from schemas.common import (
     Finite,
     Identifier,
     PositiveFinite,
-    Reading,
     SessionMeta,
     Strict,
-    Vec3,
 )
 
-MAX_TARGETS = 200_000
 MAX_STATIONS = 64
+MAX_TRANSMITTERS = 64
+MAX_SCANS = 10_000  # repeated scans of one receiver
+# the tables' sizes and the work budgets of each kind: schemas.budgets.LIMITS
+
+_SELFCAL = LIMITS["multilateration.selfcal"]
+_MEASURE = LIMITS["multilateration.measure"]
+_PLAN = LIMITS["multilateration.plan"]
+_ORIENT = LIMITS["wmps.orientation"]
+_WMEASURE = LIMITS["wmps.measure"]
+
+#: a coordinate, length or grid bound: finite and within +-MAX_COORDINATE length units (so
+#: no product or grid count derived from it overflows)
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE,
+                                    allow_inf_nan=False)]
+Vec3 = tuple[Coordinate, Coordinate, Coordinate]
+Reading = Coordinate | None  # null = no reading (beam broken, not seen), never a zero
+MIN_SIGMA, MAX_SIGMA = 1e-12, 1e6
+
+
+def _not_tiny(value: float) -> float:
+    if value < MIN_SIGMA:
+        raise PydanticCustomError("greater_than_equal", "Input should be greater than or equal "
+                                  "to {ge} (its inverse square must stay finite)",
+                                  {"ge": MIN_SIGMA})
+    return value
+
+
+#: a standard uncertainty: > 0, within 1e-12 .. 1e6 units (its inverse square stays finite)
+Sigma = Annotated[float, Field(gt=0, le=MAX_SIGMA, allow_inf_nan=False),
+                  AfterValidator(_not_tiny)]
+Row = Annotated[list[Reading], Field(max_length=2 * MAX_STATIONS)]
+
+
+def _fmt(n: float) -> str:
+    return f"{n:,.0f}" if n < 1e15 else f"{n:.3g}"
+
+
+def _at_most(limit: int, reason: str, noun: str, advice: str) -> BeforeValidator:
+    """A list of at most ``limit`` items, checked on the input before any item is validated
+    (422 ``reason``: the size, the limit and what to do)."""
+    def check(value: Any) -> Any:
+        if isinstance(value, list) and len(value) > limit:
+            raise PydanticCustomError(reason, "{got} {noun}; at most {limit} are accepted in "
+                                      "one session: {advice}",
+                                      {"got": _fmt(len(value)), "limit": _fmt(limit),
+                                       "noun": noun, "advice": advice})
+        return value
+    return BeforeValidator(check)
+
+
+def _table(item: Any, limit: int, reason: str, noun: str, advice: str) -> Any:
+    """A large list (a table): limited in size, and failing fast: validation stops at its
+    first bad item, so millions of bad cells never become millions of pydantic errors
+    (:func:`collect_errors` lists and counts them in bounded memory)."""
+    return Annotated[list[item], Field(fail_fast=True), _at_most(limit, reason, noun, advice),
+                     Field(json_schema_extra={"maxItems": limit})]
+
+
+def _budget(field: str | None, message: str, label: str | None = None,
+            **ctx: Any) -> PydanticCustomError:
+    """A ``work_budget_exceeded`` error; ``field`` (appended to the error's location) is
+    None when the validator's own location is the field already (``label`` is then the
+    message's prefix)."""
+    values = {k: _fmt(v) if isinstance(v, (int, float)) else v for k, v in ctx.items()}
+    if field is not None:
+        values["field"] = field
+    return PydanticCustomError("work_budget_exceeded", f"{label or field}: " + message, values)
+
+
+def _check_cells(cells: int, field: str) -> None:
+    if cells > MAX_CELLS:
+        raise PydanticCustomError(
+            "too_many_cells", "{field}: {got} readings; at most {limit} are accepted in one "
+            "session: split the session", {"field": field, "got": _fmt(cells),
+                                           "limit": _fmt(MAX_CELLS)})
 
 
 def _check_rows(rows: list[list] | None, width: int, what: str, field: str) -> None:
@@ -56,7 +139,7 @@ def _unique_ids(ids: list[str], field: str) -> None:
 class StationIn(Strict):
     id: Identifier
     nominal: Vec3 | None = Field(None, description="Nominal position (start value), length units.")
-    sigma: PositiveFinite | None = Field(None, description="This station's length noise (k=1).")
+    sigma: Sigma | None = Field(None, description="This station's length noise (k=1).")
 
 
 class SelfCalOptionsIn(Strict):
@@ -70,11 +153,11 @@ class SelfCalOptionsIn(Strict):
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = Field(
         None, description="Random seed of restarts and Monte Carlo; default: derived from the "
         "session's SHA-256, so the same upload always gives the same bytes.")
-    nominal_sigma: PositiveFinite = Field(
+    nominal_sigma: Sigma = Field(
         100.0, description="Standard uncertainty of each nominal station coordinate, length "
         "units: weighs the nominal's out-of-plane evidence that decides the handedness "
         "(mirror image) of the solution.")
-    home_sigma: PositiveFinite | None = Field(
+    home_sigma: Sigma | None = Field(
         None, description="The same for the home point (default nominal_sigma).")
     out_of_plane_sign: Literal[-1, 1] | None = Field(
         None, description="Side of the B1-B2-B3 plane of the station farthest from it (321 "
@@ -82,16 +165,23 @@ class SelfCalOptionsIn(Strict):
         "nominal layout the handedness is undecided and the verdict is not PASS.")
 
 
+_SPLIT = "split the session into several (one calibration each)"
+SelfCalTable = _table(Row, _SELFCAL.max_targets, "too_many_targets", "targets", _SPLIT)
+
+
 class MultilaterationSelfCalData(Strict):
     stations: list[StationIn] = Field(min_length=1, max_length=MAX_STATIONS)
-    lengths: list[list[Reading]] = Field(
-        min_length=1, max_length=MAX_TARGETS,
-        description="Relative interferometer lengths l_ij = |P_j-B_i| - |P_0-B_i|, rows = targets.",
+    lengths: SelfCalTable = Field(
+        min_length=1,
+        description="Relative interferometer lengths l_ij = |P_j-B_i| - |P_0-B_i|, rows = targets. "
+                    "Work budget (docs/limits.md): at most "
+                    f"{_SELFCAL.max_targets:,} targets and {_SELFCAL.max_readings:,} readings "
+                    "(relative + absolute).",
     )
-    absolute: list[list[Reading]] | None = Field(
+    absolute: SelfCalTable | None = Field(
         None, description="Optional ADM absolute distances |P_j - B_i|, same shape as lengths."
     )
-    sigma: PositiveFinite = Field(description="Length noise sigma (k=1), length units.")
+    sigma: Sigma = Field(description="Length noise sigma (k=1), length units.")
     home: Vec3 | None = Field(None, description="Approximate home point P_0 (start value, "
                               "frame of the nominal stations), length units.")
     options: SelfCalOptionsIn = SelfCalOptionsIn()
@@ -107,14 +197,17 @@ class MultilaterationSelfCalData(Strict):
                 "shape", "absolute has {got} rows, lengths has {want}",
                 {"got": len(self.absolute), "want": len(self.lengths)},
             )
-        _check_selfcal_counts(self.lengths, self.absolute, n)
+        total, per_target = _check_selfcal_counts(self.lengths, self.absolute, n)
+        _check_selfcal_budget(total, per_target, self.options)
         return self
 
 
-def _check_selfcal_counts(lengths: list[list], absolute: list[list] | None, n: int) -> None:
+def _check_selfcal_counts(lengths: list[list], absolute: list[list] | None, n: int
+                          ) -> tuple[int, list[int]]:
     """Counts that make a self-calibration unsolvable, known at upload (422, not a failed
     job): fewer than 4 stations, a target with fewer than 3 readings, too few targets, or
-    fewer readings (relative + absolute) than unknowns 3 m + 3 n - 3 (DESIGN.md section 1)."""
+    fewer readings (relative + absolute) than unknowns 3 m + 3 n - 3 (DESIGN.md section 1).
+    Returns (readings, readings of each target)."""
     if n < 4:
         raise PydanticCustomError(
             "too_few_stations", "{field}: a self-calibration needs at least 4 stations "
@@ -129,6 +222,7 @@ def _check_selfcal_counts(lengths: list[list], absolute: list[list] | None, n: i
     rows = zip(lengths, absolute, strict=True) if absolute is not None else \
         ((row, ()) for row in lengths)
     total = 0
+    per_target = []
     for j, (row, arow) in enumerate(rows):
         k = sum(v is not None for v in row) + sum(v is not None for v in arow)
         if k < 3:
@@ -136,12 +230,45 @@ def _check_selfcal_counts(lengths: list[list], absolute: list[list] | None, n: i
                 "too_few_readings", "{field}[{row}] has {got} readings; a target needs at "
                 "least 3 to be located", {"field": "lengths", "row": j, "got": k})
         total += k
+        per_target.append(k)
     unknowns = 3 * m + 3 * n - 3
     if total < unknowns:
         raise PydanticCustomError(
             "under_determined", "{field}: {got} readings for {want} unknowns (3 x {m} targets "
             "+ {p} system parameters): under-determined",
             {"field": "lengths", "got": total, "want": unknowns, "m": m, "p": 3 * n - 3})
+    return total, per_target
+
+
+def _check_selfcal_budget(readings: int, per_target: list[int],
+                          options: SelfCalOptionsIn) -> None:
+    """The work budget of a self-calibration (docs/limits.md): readings (the solve and the
+    worst case of data snooping, one re-solve per removal), Monte Carlo trials x readings,
+    and, with data snooping, the targets tested jointly (local redundancy 1)."""
+    if readings > _SELFCAL.max_readings:
+        raise _budget("lengths", "{got} readings (relative + absolute) are more than the "
+                      "{limit} one self-calibration job may hold (its solve and data "
+                      "snooping must finish well inside the job time limit): " + _SPLIT,
+                      got=readings, limit=_SELFCAL.max_readings)
+    trials = options.monte_carlo_trials
+    if trials * readings > _SELFCAL.max_trial_readings:
+        raise _budget("options.monte_carlo_trials", "{trials} Monte Carlo trials x {got} "
+                      "readings = {work} trial readings, more than the {limit} of one job "
+                      "(time and memory of the batched trials): use at most {most} trials "
+                      "for this session, or split it", trials=trials, got=readings,
+                      work=trials * readings, limit=_SELFCAL.max_trial_readings,
+                      most=_SELFCAL.max_trial_readings // readings)
+    if not options.reject_outliers:
+        return
+    low, extra = budgets.joint_targets(per_target, readings)
+    if low + extra > _SELFCAL.max_joint_targets:
+        raise _budget("lengths", "{got} targets may be tested jointly by data snooping: {low} "
+                      "with exactly 4 readings (local redundancy 1, every target of a "
+                      "4-station network) and {extra} that its removals (at most 10 % of the "
+                      "readings) could bring down to 4; at most {limit} can be tested in one "
+                      "job: add readings (more stations, absolute distances), split the "
+                      "session, or set options.reject_outliers to false", got=low + extra,
+                      low=low, extra=extra, limit=_SELFCAL.max_joint_targets)
 
 
 class ReferencePoint(Strict):
@@ -149,21 +276,35 @@ class ReferencePoint(Strict):
 
     index: Annotated[int, Field(ge=0)] = Field(description="Row of the point in the readings.")
     coordinates: Vec3
-    uncertainty: PositiveFinite = Field(description="Standard uncertainty per axis, length units.")
+    uncertainty: Sigma = Field(description="Standard uncertainty per axis, length units.")
+
+
+VersionNumber = Annotated[int, Field(ge=1, le=2**31 - 1)]
+MeasureTable = _table(Row, _MEASURE.max_points, "too_many_points", "points",
+                      "split the session into several measurements")
 
 
 class MultilaterationMeasureData(Strict):
-    calibration_version: Literal["active"] | Annotated[int, Field(ge=1)] = "active"
+    calibration_version: Literal["active"] | VersionNumber = "active"
     station_ids: list[Identifier] = Field(min_length=1, max_length=MAX_STATIONS,
                                           description="Column order of lengths.")
-    lengths: list[list[Reading]] = Field(min_length=1, max_length=1_000_000)
-    sigma: PositiveFinite
-    point_ids: list[Identifier] | None = None
-    reference_points: list[ReferencePoint] = Field(default_factory=list, max_length=10_000)
+    lengths: MeasureTable = Field(min_length=1, description=(
+        f"Rows = points. At most {_MEASURE.max_points:,} points and "
+        f"{_MEASURE.max_readings:,} readings (docs/limits.md)."))
+    sigma: Sigma
+    point_ids: _table(Identifier, _MEASURE.max_points, "too_many_points", "point ids",
+                      "split the session") | None = None
+    reference_points: _table(ReferencePoint, 10_000, "too_many_points", "reference points",
+                             "split the session") = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _shapes(self) -> MultilaterationMeasureData:
         _check_rows(self.lengths, len(self.station_ids), "station", "lengths")
+        readings = budgets._seen(self.lengths)
+        if readings > _MEASURE.max_readings:
+            raise _budget("lengths", "{got} readings are more than the {limit} one "
+                          "measurement job may hold: split the session into several",
+                          got=readings, limit=_MEASURE.max_readings)
         if self.point_ids is not None and len(self.point_ids) != len(self.lengths):
             raise PydanticCustomError("shape", "point_ids has {got} ids for {want} rows",
                                       {"got": len(self.point_ids), "want": len(self.lengths)})
@@ -177,19 +318,37 @@ class MultilaterationMeasureData(Strict):
 class Box(Strict):
     min: Vec3
     max: Vec3
-    step: PositiveFinite = Field(description="Grid spacing of the PDOP map, length units.")
+    step: Annotated[float, Field(gt=0, le=MAX_COORDINATE, allow_inf_nan=False)] = Field(
+        description="Grid spacing of the PDOP map, length units. Work budget: at most "
+        f"{_PLAN.max_grid_points:,} grid points over all layouts (docs/limits.md).")
+
+    @property
+    def grid_points(self) -> float:
+        """Points of the PDOP grid (a float: a tiny step may give more than any int64)."""
+        n = 1.0
+        for a, b in zip(self.min, self.max, strict=True):
+            n *= math.floor((b - a) / self.step) + 1.0 if (b - a) / self.step < 1e18 \
+                else math.inf
+        return n
 
     @model_validator(mode="after")
     def _order(self) -> Box:
         if any(a >= b for a, b in zip(self.min, self.max, strict=True)):
             raise PydanticCustomError("range", "box min must be below max on every axis", {})
-        n = 1
-        for a, b in zip(self.min, self.max, strict=True):
-            n *= int((b - a) / self.step) + 1
-        if n > 2_000_000:
-            raise PydanticCustomError("range", "PDOP grid of {n} points is too large (max 2e6)",
-                                      {"n": n})
+        _check_grid(self.grid_points, 1, field=None)
         return self
+
+
+def _check_grid(points: float, layouts: int, field: str | None = "volume") -> None:
+    if not points * layouts <= _PLAN.max_grid_points:  # also inf
+        raise _budget(field, "a PDOP grid of {got} points x {layouts} layout(s) is more "
+                      "than the {limit} grid points one planning job may evaluate: use a "
+                      "larger volume.step (or fewer alternatives)", label="volume",
+                      got=points, layouts=layouts, limit=_PLAN.max_grid_points)
+
+
+#: the grid of a plan without a volume (11 x 11 x 11 over the targets' bounding box)
+DEFAULT_GRID_POINTS = 11 ** 3
 
 
 def _require_nominals(stations: list[StationIn], field: str) -> None:
@@ -222,9 +381,11 @@ class MultilaterationPlanData(Strict):
     layout_name: LayoutName = Field("planned", description="Name of the main layout in the "
                                     "comparison with the alternatives.")
     stations: list[StationIn] = Field(min_length=1, max_length=MAX_STATIONS)
-    targets: list[Vec3] = Field(min_length=1, max_length=MAX_TARGETS)
-    sigma: PositiveFinite
-    absolute_sigma: PositiveFinite | None = Field(
+    targets: _table(Vec3, _PLAN.max_targets, "too_many_targets", "planned targets",
+                    "plan with fewer, representative targets") = Field(
+        min_length=1, description=f"At most {_PLAN.max_targets:,} targets (docs/limits.md).")
+    sigma: Sigma
+    absolute_sigma: Sigma | None = Field(
         None, description="Plan ADM absolute distances with this sigma as well (k=1).")
     home: Vec3 | None = Field(None, description="Planned home point P_0 (default: the "
                               "targets' centroid), length units.")
@@ -239,6 +400,9 @@ class MultilaterationPlanData(Strict):
     @model_validator(mode="after")
     def _nominals(self) -> MultilaterationPlanData:
         _require_nominals(self.stations, "stations")
+        layouts = 1 + len(self.alternatives)
+        _check_grid(self.volume.grid_points if self.volume is not None
+                    else DEFAULT_GRID_POINTS, layouts)
         names = [self.layout_name] + [a.name for a in self.alternatives]
         for k, name in enumerate(names[1:]):
             if name in names[:k + 1]:
@@ -250,7 +414,7 @@ class MultilaterationPlanData(Strict):
 
 # --- wMPS ----------------------------------------------------------------------------------
 
-Plane = tuple[Finite, Finite, Finite, Finite]
+Plane = tuple[Coordinate, Coordinate, Coordinate, Coordinate]
 AnglePair = tuple[Reading, Reading]
 
 
@@ -269,29 +433,33 @@ class TransmitterIn(Strict):
 
 class ControlPoint(Strict):
     coordinates: Vec3
-    sigma: PositiveFinite = Field(description="Standard uncertainty per axis, length units.")
+    sigma: Sigma = Field(description="Standard uncertainty per axis, length units.")
+
+
+AngleRow = Annotated[list[AnglePair], Field(max_length=MAX_TRANSMITTERS)]
+Scans = Annotated[list[AngleRow], Field(fail_fast=True, max_length=MAX_SCANS)]
 
 
 class ReceiverObservation(Strict):
     id: Identifier
-    angles: list[AnglePair] = Field(description="Scan angles per transmitter: [plane 0, plane 1].")
+    angles: AngleRow = Field(description="Scan angles per transmitter: [plane 0, plane 1].")
     control_point: ControlPoint | None = None
 
 
-SigmaPair = tuple[PositiveFinite | None, PositiveFinite | None]
+SigmaPair = tuple[Sigma | None, Sigma | None]
 
 
 class OrientationReceiver(Strict):
     """A receiver of an orientation session: one scan (``angles``) or repeated scans."""
 
     id: Identifier
-    angles: list[AnglePair] | None = Field(
+    angles: AngleRow | None = Field(
         None, description="One scan per transmitter: [plane 0, plane 1]. Give this or scans.")
-    scans: list[list[AnglePair]] | None = Field(
-        None, min_length=1, max_length=10_000,
+    scans: Scans | None = Field(
+        None, min_length=1,
         description="Repeated scans of the receiver standing still: [scan][transmitter]. "
                     "Their circular mean is the observation, with sigma / sqrt(n seen).")
-    sigma: list[SigmaPair] | None = Field(
+    sigma: Annotated[list[SigmaPair], Field(max_length=MAX_TRANSMITTERS)] | None = Field(
         None, description="Per transmitter and plane: the angle noise of one scan (k=1, "
                           "angle units), overriding data.sigma_angle; null = the default.")
     control_point: ControlPoint | None = None
@@ -307,15 +475,20 @@ class OrientationReceiver(Strict):
 class ScaleBar(Strict):
     receiver_a: Identifier
     receiver_b: Identifier
-    length: PositiveFinite
-    sigma: PositiveFinite
+    length: Annotated[float, Field(gt=0, le=MAX_COORDINATE, allow_inf_nan=False)]
+    sigma: Sigma
 
 
 class WmpsOrientationData(Strict):
-    transmitters: list[TransmitterIn] = Field(min_length=1, max_length=64)
-    receivers: list[OrientationReceiver] = Field(min_length=1, max_length=MAX_TARGETS)
-    scale_bars: list[ScaleBar] = Field(default_factory=list, max_length=10_000)
-    sigma_angle: PositiveFinite = Field(description="Scan-angle noise of one scan (k=1), "
+    transmitters: list[TransmitterIn] = Field(min_length=1, max_length=MAX_TRANSMITTERS)
+    receivers: _table(OrientationReceiver, _ORIENT.max_receivers, "too_many_receivers",
+                      "receivers", "split the session") = Field(
+        min_length=1, description=f"At most {_ORIENT.max_receivers:,} receivers and "
+        f"{_ORIENT.max_readings:,} plane readings, repeated scans counted one by one "
+        "(docs/limits.md).")
+    scale_bars: _table(ScaleBar, 10_000, "too_many_scale_bars", "scale bars",
+                       "split the session") = Field(default_factory=list)
+    sigma_angle: Sigma = Field(description="Scan-angle noise of one scan (k=1), "
                                         "angle units; receivers[].sigma overrides it.")
     alpha: Annotated[float, Field(gt=0, lt=0.5)] = 0.001
 
@@ -330,6 +503,7 @@ class WmpsOrientationData(Strict):
                     "transmitter", "receivers[].sigma")
         for r in self.receivers:
             _check_rows(r.scans, t, "transmitter", f"receivers[{r.id}].scans")
+        _check_wmps_readings(self.receivers, _ORIENT.max_readings, "orientation")
         ids = {r.id for r in self.receivers}
         for k, bar in enumerate(self.scale_bars):
             for end in (bar.receiver_a, bar.receiver_b):
@@ -339,25 +513,46 @@ class WmpsOrientationData(Strict):
         return self
 
 
+def _check_wmps_readings(receivers: list, limit: int, what: str) -> None:
+    """Plane readings of the receivers (repeated scans one by one) within the budget."""
+    cells = 0
+    for r in receivers:
+        scans = getattr(r, "scans", None)
+        if scans is not None:
+            cells += sum(2 * len(s) for s in scans)
+        elif r.angles is not None:
+            cells += 2 * len(r.angles)
+    _check_cells(cells, "receivers")
+    if cells > limit:
+        raise _budget("receivers", "{got} plane readings (receivers x transmitters x 2, "
+                      "repeated scans one by one) are more than the {limit} one {what} job "
+                      "may hold: split the session", got=cells, limit=limit, what=what)
+
+
 class ReferenceReceiver(Strict):
     id: Identifier
     position: Vec3 | None = Field(None, description="Known position; null = positioned from "
                                   "its own mean scan angles.")
-    scans: list[list[AnglePair]] = Field(min_length=3, description="Repeated scans: [scan][t].")
+    scans: Scans = Field(min_length=3, description="Repeated scans: [scan][t].")
 
 
 class WmpsMeasureData(Strict):
-    calibration_version: Literal["active"] | Annotated[int, Field(ge=1)] = "active"
-    transmitter_ids: list[Identifier] = Field(min_length=1, max_length=64)
-    references: list[ReferenceReceiver] = Field(default_factory=list, max_length=1000)
-    receivers: list[ReceiverObservation] = Field(min_length=1, max_length=1_000_000)
+    calibration_version: Literal["active"] | VersionNumber = "active"
+    transmitter_ids: list[Identifier] = Field(min_length=1, max_length=MAX_TRANSMITTERS)
+    references: _table(ReferenceReceiver, 1000, "too_many_receivers", "reference receivers",
+                       "use fewer references") = Field(default_factory=list)
+    receivers: _table(ReceiverObservation, _WMEASURE.max_receivers, "too_many_receivers",
+                      "receivers", "split the session into several measurements") = Field(
+        min_length=1, description=f"At most {_WMEASURE.max_receivers:,} receivers and "
+        f"{_WMEASURE.max_readings:,} plane readings (docs/limits.md).")
     weighting: Literal["dynamic-nearest", "dynamic-idw", "unweighted", "linear"] = (
         "dynamic-nearest"
     )
-    sigma_angle: PositiveFinite | None = Field(
+    sigma_angle: Sigma | None = Field(
         None, description="Angle noise for unweighted solutions; default from references."
     )
-    reference_points: list[ReferencePoint] = Field(default_factory=list, max_length=10_000)
+    reference_points: _table(ReferencePoint, 10_000, "too_many_points", "reference points",
+                             "split the session") = Field(default_factory=list)
     reject_planes: bool = Field(True, description="Reject the plane with the largest |w| "
                                 "above the critical value and re-solve (points with >= 5 "
                                 "planes); false = test and flag only.")
@@ -375,6 +570,9 @@ class WmpsMeasureData(Strict):
         _check_rows([r.angles for r in self.receivers], t, "transmitter", "receivers[].angles")
         for k, ref in enumerate(self.references):
             _check_rows(ref.scans, t, "transmitter", f"references[{k}].scans")
+        _check_wmps_readings(self.receivers, _WMEASURE.max_readings, "measurement")
+        _check_cells(sum(2 * len(s) for ref in self.references for s in ref.scans),
+                     "references")
         if self.weighting.startswith("dynamic") and not self.references:
             raise PydanticCustomError("missing", "dynamic weighting needs reference receivers", {})
         if len({r.position is None for r in self.references}) > 1:
@@ -417,12 +615,16 @@ class CalibrationSource(Strict):
     note: str | None = Field(None, max_length=2000)
 
 
+CovarianceRow = Annotated[list[Finite], Field(max_length=6 * MAX_TRANSMITTERS)]
+
+
 class WmpsImportData(Strict):
-    transmitters: list[ImportedTransmitter] = Field(min_length=1, max_length=64)
-    covariance: list[list[Finite]] | None = Field(
+    transmitters: list[ImportedTransmitter] = Field(min_length=1, max_length=MAX_TRANSMITTERS)
+    covariance: Annotated[list[CovarianceRow],
+                          Field(fail_fast=True, max_length=6 * MAX_TRANSMITTERS)] | None = Field(
         None, description="Full (6t x 6t) covariance, transmitters in order, rows as in "
                           "transmitters[].covariance; excludes per-transmitter covariances.")
-    covariance_dof: Annotated[int, Field(ge=1)] | None = Field(
+    covariance_dof: Annotated[int, Field(ge=1, le=10**9)] | None = Field(
         None, description="Degrees of freedom of the covariance (null = taken as known).")
     source: CalibrationSource
     datum: Annotated[str, Field(min_length=1, max_length=500)] = "vendor calibration frame"
@@ -493,3 +695,84 @@ SESSION_KINDS = {
     "wmps.measure": "wmps",
     "wmps.import": "wmps",
 }
+
+
+# --- all the errors of an invalid upload, in bounded memory --------------------------------
+
+#: the tables (large lists of a kind's ``data``) that fail fast, and their item types
+LARGE_LISTS: dict[str, dict[str, Any]] = {
+    "multilateration.selfcal": {"lengths": Row, "absolute": Row},
+    "multilateration.measure": {"lengths": Row, "point_ids": Identifier,
+                                "reference_points": ReferencePoint},
+    "multilateration.plan": {"targets": Vec3},
+    "wmps.orientation": {"receivers": OrientationReceiver, "scale_bars": ScaleBar},
+    "wmps.measure": {"receivers": ReceiverObservation, "references": ReferenceReceiver,
+                     "reference_points": ReferencePoint},
+    "wmps.import": {"covariance": CovarianceRow},
+}
+_CHUNK = 256  # items validated at once: bounds the errors pydantic holds at a time
+_ADAPTERS: dict[tuple[str, str], TypeAdapter] = {}
+
+
+def _items_adapter(kind: str, name: str) -> TypeAdapter:
+    key = (kind, name)
+    if key not in _ADAPTERS:
+        _ADAPTERS[key] = TypeAdapter(list[LARGE_LISTS[kind][name]])
+    return _ADAPTERS[key]
+
+
+def _table_errors(kind: str, name: str, items: list, want: int) -> tuple[list[dict], int]:
+    """(the first ``want`` errors of the items of one table, how many errors in all),
+    validating ``_CHUNK`` items at a time and materialising only the errors listed."""
+    adapter = _items_adapter(kind, name)
+    listed: list[dict] = []
+    total = 0
+    for start in range(0, len(items), _CHUNK):
+        try:
+            adapter.validate_python(items[start:start + _CHUNK])
+        except ValidationError as exc:
+            total += exc.error_count()
+            if len(listed) < want:
+                for e in exc.errors(include_url=False)[:want - len(listed)]:
+                    loc = e["loc"]
+                    listed.append({**e, "loc": (kind, "data", name, start + loc[0], *loc[1:])})
+    return listed, total
+
+
+def collect_errors(first: list[dict], load: Callable[[], Any],
+                   limit: int = MAX_ERRORS) -> tuple[list[dict], int]:
+    """(the first ``limit`` errors of an invalid upload, how many it has in all).
+
+    ``first`` are the errors of the validation itself (``ValidationError.errors()``): its
+    tables fail fast, so a table contributes only its first bad item. For every table
+    named there, its items are validated again in chunks (``load()`` gives the upload as
+    a Python object), so all its errors are counted and the first ones listed, in memory
+    bounded by a chunk whatever the table holds. Errors inside a receiver's repeated
+    scans stay fail-fast: the first bad scan of each receiver is counted.
+    """
+    out: list[dict] = []
+    total = 0
+    done: set[str] = set()
+    obj: Any = None
+    for e in first:
+        loc = e.get("loc", ())
+        kind = loc[0] if loc else None
+        name = loc[2] if len(loc) > 3 and loc[1] == "data" and isinstance(loc[3], int) \
+            else None
+        if name is not None and name in LARGE_LISTS.get(kind, {}):
+            if name in done:
+                continue
+            if obj is None:
+                obj = load()
+            items = (obj.get("data") or {}).get(name) if isinstance(obj, dict) and \
+                isinstance(obj.get("data"), dict) else None
+            if isinstance(items, list):
+                done.add(name)
+                listed, count = _table_errors(kind, name, items, max(limit - len(out), 0))
+                out.extend(listed)
+                total += count
+                continue
+        if len(out) < limit:
+            out.append(e)
+        total += 1
+    return out, total

@@ -7,11 +7,21 @@ validated in a small process pool; the API process gets back only the envelope i
 store the session (network, kind, time, operator, calibration version) or the problem's
 error list. Small bodies are validated in the calling thread (a few ms, no IPC).
 The worker parses the stored bytes again with the same parser (``parse_upload``).
+
+Before any parser sees a JSON text (the body, or the multipart ``session`` part in
+``schemas.csv_tables``) its structure is checked without recursion
+(:func:`schemas.budgets.json_structure_error`: nesting depth, keys per object), so no
+RecursionError can reach the app. An invalid upload lists at most
+:data:`schemas.budgets.MAX_ERRORS` errors, then one ``more_errors`` entry with the count of
+the rest; the models' tables fail fast and are re-validated in chunks
+(:func:`schemas.sessions.collect_errors`), so a body of a million bad cells costs neither
+a million pydantic errors nor a million messages.
 """
 
 from __future__ import annotations
 
 import atexit
+import json
 import multiprocessing
 import threading
 from concurrent.futures import ProcessPoolExecutor
@@ -21,7 +31,9 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from schemas.csv_tables import TableError
+from schemas.budgets import json_structure_error, more_errors
+from schemas.csv_tables import TableError, compose_session, is_multipart
+from schemas.sessions import collect_errors
 
 #: bodies up to this size are validated in the calling thread
 INLINE_LIMIT = 512 * 1024
@@ -52,12 +64,24 @@ def validate(raw: bytes, content_type: str) -> tuple[Envelope | None, list[dict]
     from service.api.problems import validation_errors
     from service.usecases.sessions import parse_upload
 
+    multipart = is_multipart(content_type)
+    if not multipart:
+        structure = json_structure_error(raw, "body")
+        if structure is not None:
+            return None, [structure]
     try:
         up = parse_upload(raw, content_type)
     except TableError as exc:
-        return None, list(exc.errors)
+        return None, exc.problem_errors()
     except ValidationError as exc:
-        return None, validation_errors(exc.errors())
+        def load() -> Any:  # the upload as a Python object, for the tables' errors
+            return compose_session(raw, content_type) if multipart else json.loads(raw)
+
+        listed, total = collect_errors(exc.errors(include_url=False), load)
+        errors = validation_errors(listed)
+        if total > len(listed):
+            errors.append(more_errors(total - len(listed)))
+        return None, errors
     return Envelope(network_id=up.network_id, kind=up.kind,
                     measured_at=getattr(up, "measured_at", None),
                     operator=getattr(up, "operator", None),

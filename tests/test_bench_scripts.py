@@ -34,3 +34,9 @@ def test_wmps_bench_small_run():
                "--repeats", "1")
     assert out.returncode in (0, 1), out.stderr
     assert "status ok" in out.stdout and "TARGETS" in out.stdout, out.stdout
+
+
+def test_load_bench_small_embedded_run():
+    out = _run("bench/bench_load.py", "--mode", "embedded", "--uploads", "12", "--clients", "3")
+    assert out.returncode == 0, out.stdout + out.stderr[-3000:]
+    assert "lost 0, duplicated 0, 5xx 0" in out.stdout and "load test: clean" in out.stdout

@@ -144,7 +144,9 @@ def test_openapi_publishes_upload_schema_and_examples(client):
     assert "SessionUpload" in spec["components"]["schemas"]
     examples = spec["paths"]["/v1/sessions"]["post"]["requestBody"]["content"][
         "application/json"]["examples"]
-    assert set(examples) == {"selfcal", "plan"}
+    from schemas.sessions import SESSION_KINDS
+
+    assert set(examples) == set(SESSION_KINDS)  # one example per session kind
     # every published example is a valid upload
     from pydantic import TypeAdapter
 

@@ -17,13 +17,35 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+#: retries of a job message while the database is unavailable (backing off to 30 s each)
+DB_RETRIES = 40
+
+
+def database_unavailable(exc: BaseException) -> bool:
+    """The database is down, read-only or full (a 503 for the API): worth trying later."""
+    from service.api.problems import classify_database_error
+
+    kind = classify_database_error(exc)
+    return kind is not None and kind[0] == 503
+
+
 @app.task(name="lvmcal.run_job", bind=True, acks_late=True)
 def run_job(self, job_id: str) -> str:
     """Run job ``job_id`` once; a duplicate delivery finds it claimed or finished and skips.
-    A succeeded job's documents are queued behind the jobs already waiting."""
+    A succeeded job's documents are queued behind the jobs already waiting. While the
+    database is unavailable the message is retried with back-off rather than acknowledged
+    as done (the job row, unreachable, could not say it is still to do); a job it had
+    claimed is re-sent by the reconciler once its heartbeat is stale."""
     with bound_contextvars(job_id=job_id):  # on every log line of the job
-        outcome = execute_job(job_id, worker_name(),
-                              timeout_errors=(JobTimeout, SoftTimeLimitExceeded))
+        try:
+            outcome = execute_job(job_id, worker_name(),
+                                  timeout_errors=(JobTimeout, SoftTimeLimitExceeded))
+        except Exception as exc:
+            if not database_unavailable(exc):
+                raise
+            n = self.request.retries
+            raise self.retry(exc=exc, countdown=min(1.0 * 2 ** n, 30.0),
+                             max_retries=DB_RETRIES) from None
         if outcome == "succeeded":
             from service.dispatch import publish_report
 

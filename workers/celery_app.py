@@ -49,7 +49,8 @@ def make_celery(*, publisher: bool = False) -> Celery:
     s = get_settings()
     app = Celery("lvmcal-publisher" if publisher else "lvmcal",
                  broker=s.broker_url or "redis://127.0.0.1:6379/0",
-                 include=[] if publisher else ["workers.tasks"], set_as_current=not publisher)
+                 include=[] if publisher else ["workers.tasks", "workers.heartbeat"],
+                 set_as_current=not publisher)
     transport = {"visibility_timeout": int(visibility_timeout_s()),
                  "queue_order_strategy": "priority"}
     if publisher:

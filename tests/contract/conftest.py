@@ -7,10 +7,9 @@ import pytest
 
 #: (test, operation in the test id, exception raised, reason); the admin run's coverage
 #: phase sends the boundary values that find them
-KNOWN_FINDINGS = [
-    ("test_operation_conforms_as_admin", "POST /v1/sessions", OverflowError,
-     "schemas/sessions.py Box._order: int((b - a) / step) overflows for a tiny positive "
-     "step (5e-324): 500 instead of 422 (multilateration.plan data.volume.step)"),
+KNOWN_FINDINGS: list[tuple[str, str, type[BaseException], str]] = [
+    # fixed: schemas/sessions.py Box (a plan volume step of 5e-324 overflowed int(); now
+    # the grid budget refuses it, 422); tests/service/test_hostile_inputs.py keeps the row
 ]
 
 

@@ -134,9 +134,14 @@ def test_networks_crud_and_problem_for_unknown(client, network):
 
 
 def test_health(client):
+    from workers.heartbeat import RunnerHeartbeat
+
     assert client.get("/v1/health/live").json() == {"status": "ok"}
+    r = client.get("/v1/health/ready")  # no job runner has beaten yet: not ready
+    assert r.status_code == 503 and r.json()["failed"] == ["job_runners"], r.text
+    RunnerHeartbeat("embedded", "jobs").beat(first=True)
     r = client.get("/v1/health/ready")
-    assert r.status_code == 200 and r.json()["checks"]["database"] == "ok"
+    assert r.status_code == 200 and r.json()["checks"]["database"] == "ok", r.text
 
 
 def test_openapi_publishes_upload_schema_and_examples(client):

@@ -222,9 +222,12 @@ def test_chunked_body_over_the_limit_answers_413_too_large(env, spec, monkeypatc
     get_settings.cache_clear()
 
 
-def test_eight_concurrent_creations_of_one_network_make_one(live_env, spec, tmp_path):
+def test_on_a_real_server_eight_concurrent_creations_make_one_and_chunked_is_413(
+        live_env, spec, tmp_path):
+    """8 threads create one network at once: one 201, seven 409; then a chunked body over
+    the limit (h11 over a socket, not the in-process client) answers 413 too."""
     port = free_port()
-    proc = start_serve(live_env, tmp_path, port)
+    proc = start_serve({**live_env, "LVMCAL_MAX_BODY_BYTES": "65536"}, tmp_path, port)
     try:
         base = f"http://127.0.0.1:{port}"
         barrier = threading.Barrier(8)
@@ -251,6 +254,19 @@ def test_eight_concurrent_creations_of_one_network_make_one(live_env, spec, tmp_
                 _assert_problem(spec, "POST", "/v1/networks", r)
         listed = httpx.get(base + "/v1/networks").json()["items"]
         assert [n["id"] for n in listed].count("race-1") == 1
+
+        def chunks():
+            yield b'{"network_id": "race-1",'
+            for _ in range(8):
+                yield b" " * 16384
+
+        before = _counts()
+        r = httpx.post(base + "/v1/sessions", content=chunks(), timeout=30,
+                       headers={"Content-Type": "application/json"})
+        assert r.request.headers.get("transfer-encoding") == "chunked"
+        problem = _assert_problem(spec, "POST", "/v1/sessions", r)
+        assert r.status_code == 413 and problem["type"].endswith("too_large"), problem
+        assert _counts() == before
     finally:
         proc.terminate()
         try:

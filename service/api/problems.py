@@ -24,6 +24,7 @@ from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from schemas.sessions import SESSION_KINDS
+from service.audit.settings import AuditKeyError
 from service.usecases.errors import UseCaseError
 
 PROBLEM = "application/problem+json"
@@ -173,6 +174,15 @@ def install(app: FastAPI) -> None:
                        + "; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
                        instance=request.url.path, errors=errs,
                        type_=TYPE_BASE + "validation")
+
+    @app.exception_handler(AuditKeyError)
+    async def _audit_key(request: Request, exc: AuditKeyError):
+        """The process cannot extend the audit chain (no key, or another key than the
+        chain's): a deployment fault, nothing stored; the operator must fix the key."""
+        error_log.error("audit key unusable", error=str(exc)[:300])
+        return problem(503, "Audit key unusable", detail=str(exc)[:500],
+                       instance=request.url.path, type_=TYPE_BASE + "audit_key_unusable",
+                       headers={"Retry-After": "60"})
 
     @app.exception_handler(UseCaseError)
     async def _usecase(request: Request, exc: UseCaseError):

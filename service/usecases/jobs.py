@@ -131,6 +131,16 @@ class Heartbeat:
                 log.warning("heartbeat failed for job %s", self.claim.job_id, exc_info=True)
 
 
+def database_fault(exc: BaseException) -> bool:
+    """True when ``exc`` is the database being unreachable or failing under us (connection
+    lost, server stopped, pool exhausted), not the job's own error."""
+    from sqlalchemy import exc as sa_exc
+
+    return isinstance(exc, sa_exc.OperationalError | sa_exc.InterfaceError
+                      | sa_exc.DisconnectionError | sa_exc.TimeoutError) or bool(
+        getattr(exc, "connection_invalidated", False))
+
+
 def execute_job(job_id: str, worker: str,
                 timeout_errors: tuple[type[BaseException], ...] = (JobTimeout,)) -> str:
     """Claim and run one job. Returns what happened: succeeded, failed, requeued, skipped, lost.
@@ -167,17 +177,24 @@ def execute_job(job_id: str, worker: str,
         return _fail(claim, {"reason": "time_limit",
                              "message": f"job exceeded its {settings.job_time_limit_s:g} s limit"})
     except Exception as exc:
-        log.exception("job %s crashed (attempt %d)", job_id, claim.attempt)
+        infrastructure = database_fault(exc)
+        log.exception("job %s crashed (attempt %d%s)", job_id, claim.attempt,
+                      ", database fault" if infrastructure else "")
+        # (if the database is still down this raises too: the task is retried, and the job,
+        # silent, is reclaimed once it is back)
         with unit_of_work() as db:
             if not _still_owned(db, claim):
                 return "lost"
             job = db.get(Job, job_id)
-            if claim.attempt < job.max_attempts:
+            if claim.attempt < job.max_attempts or infrastructure:
                 job.status, job.worker, job.queued_at, job.published_at = (
                     "queued", None, utcnow(), None)
+                if infrastructure:  # the database failed, not the job: not an attempt
+                    job.attempts = claim.attempt - 1
                 append_event(db, actor=f"worker:{worker}", action="job.requeued",
                              subject_type="job", subject_id=job.id, network_id=job.network_id,
-                             details={"attempt": claim.attempt, "error": repr(exc)[:500]})
+                             details={"attempt": claim.attempt, "error": repr(exc)[:500],
+                                      "database_fault": infrastructure})
                 return "requeued"
             _finish_failed(db, job, {"reason": "internal_error", "message": repr(exc)[:2000]},
                            worker)

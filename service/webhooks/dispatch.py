@@ -27,9 +27,9 @@ def request_delivery() -> None:
     if not get_settings().distributed:
         return
     try:
-        from workers.celery_app import get_celery
+        from workers.celery_app import get_publisher
 
-        get_celery().send_task(TASK_NAME, retry=False)
+        get_publisher().send_task(TASK_NAME, retry=False)  # bounded, no retry
     except Exception:
         log.warning("could not request webhook deliveries; the reconciler will",
                     exc_info=True)

@@ -27,9 +27,10 @@ def live_env(env, monkeypatch) -> dict[str, str]:
         values["LVMCAL_BROKER_URL"] = BROKER_URL
         monkeypatch.setenv("LVMCAL_BROKER_URL", BROKER_URL)
         get_settings.cache_clear()
-        from workers.celery_app import get_celery
+        from workers.celery_app import get_celery, get_publisher
 
         get_celery.cache_clear()
+        get_publisher.cache_clear()
     yield values
     if BROKER_URL:
         from workers.celery_app import get_celery

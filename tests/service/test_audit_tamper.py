@@ -418,8 +418,10 @@ def test_a_process_with_another_key_appends_nothing(client, history, monkeypatch
     """A deployment that gave a process another key: it refuses to extend the chain (the
     request fails) instead of writing events nobody can verify."""
     monkeypatch.setenv("LVMCAL_AUDIT_KEY", "ab" * 32)
-    with pytest.raises(AuditKeyError, match="does not verify with this process's audit key"):
-        client.post("/v1/networks", json={"id": "cell-2", "name": "2", "kind": "wmps"})
+    r = client.post("/v1/networks", json={"id": "cell-2", "name": "2", "kind": "wmps"})
+    assert r.status_code == 503 and r.json()["type"].endswith("/audit_key_unusable"), r.text
+    assert "does not verify with this process's audit key" in r.json()["detail"]
+    assert client.get("/v1/networks/cell-2").status_code == 404  # nothing stored
     with pytest.raises(AuditKeyError, match="does not verify with this process's audit key"), \
             unit_of_work() as db:
         lifecycle.approve(db, history["network"], 3, BOB, "approved")

@@ -148,9 +148,10 @@ def _accept_upload(raw: bytes, header: str, path: str, response: Response,
         sess, job, created = sessions_uc.submit_session(db, upload, raw, stored_type,
                                                         actor.name, idempotency_key,
                                                         rerun=rerun)
-        db.commit()
+        # the answer is built before the commit: once it is stored, nothing can fail
         accepted = SessionAccepted(session_id=sess.id, sha256=sess.sha256,
                                    job=jobs_out(db, [job])[0])
+        db.commit()
     if created:
         publish_job(job.id)
     response.headers["Location"] = f"/v1/jobs/{job.id}"

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import AwareDatetime, BaseModel, Field
 
-from schemas.common import Strict
+from schemas.common import SingleLine, Strict
 
 Role = Literal["submitter", "reviewer", "auditor", "admin"]
 
@@ -15,7 +15,7 @@ Role = Literal["submitter", "reviewer", "auditor", "admin"]
 class KeyCreate(Strict):
     """A new key of the caller's site."""
 
-    name: str = Field(min_length=1, max_length=200, description="The actor the key acts as "
+    name: SingleLine = Field(min_length=1, max_length=200, description="The actor the key acts as "
                       "(a person or a system such as 'mes-cell-7'); compared normalised.")
     roles: list[Role] = Field(min_length=1, max_length=4)
     expires_at: AwareDatetime | None = Field(None, description="Optional expiry (with offset).")

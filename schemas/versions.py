@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, StringConstraints
 
-from schemas.common import Strict
+from schemas.common import MultiLine, Strict
 
 VersionStatus = Literal["candidate", "approved", "active", "superseded", "rejected", "retired"]
 QaVerdict = Literal["pass", "fail"]
@@ -92,7 +92,7 @@ class Override(Strict):
     """A reviewer's written decision to approve / activate a version whose QA verdict is
     not pass; recorded on the version, in the audit event and on the version report."""
 
-    reason: Annotated[str, StringConstraints(strip_whitespace=True)] = Field(
+    reason: Annotated[MultiLine, StringConstraints(strip_whitespace=True)] = Field(
         min_length=OVERRIDE_MIN_LENGTH, max_length=2000, examples=[
         "max PDOP 3.1 over targets near the floor only; station sigmas 15 um, within the "
         "cell's 50 um budget"])
@@ -101,7 +101,7 @@ class Override(Strict):
 class ApproveBody(Strict):
     """An approval signature: its meaning is recorded with the approver's name and time."""
 
-    meaning: str = Field(min_length=3, max_length=2000, examples=[
+    meaning: MultiLine = Field(min_length=3, max_length=2000, examples=[
         "reviewed residuals and uncertainties; approved for production use"])
     override: Override | None = Field(
         None, description="Required when the version's QA verdict is not pass (otherwise "
@@ -111,12 +111,13 @@ class ApproveBody(Strict):
 class ReasonBody(Strict):
     """Why a version is rejected or retired."""
 
-    reason: str = Field(min_length=3, max_length=2000,
-                        examples=["station B3 was bumped during the session"])
+    reason: MultiLine = Field(min_length=3, max_length=2000,
+                              examples=["station B3 was bumped during the session"])
 
 
 class ActivateBody(Strict):
-    reason: str | None = Field(None, max_length=2000, examples=["new shift calibration"])
+    reason: MultiLine | None = Field(None, max_length=2000,
+                                     examples=["new shift calibration"])
     override: Override | None = Field(
         None, description="Required when the version's QA verdict is not pass (otherwise "
         "409 verdict_not_pass); refused when it passed (422 override_not_needed).")

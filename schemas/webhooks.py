@@ -24,7 +24,7 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, Field, HttpUrl, TypeAdapter, UrlConstraints
 
-from schemas.common import Strict
+from schemas.common import MultiLine, Strict
 from schemas.jobs import JobError, QaVerdict
 
 EventType = Literal["job.succeeded", "job.failed", "version.created", "version.approved",
@@ -43,7 +43,7 @@ class WebhookCreate(Strict):
         None, min_length=1, max_length=len(EVENT_TYPES),
         description="Only these event types; omitted or null: every type, including types "
         "added later.")
-    description: str | None = Field(None, max_length=500)
+    description: MultiLine | None = Field(None, max_length=500)
 
     model_config = Strict.model_config | {"json_schema_extra": {"examples": [{
         "url": "https://mes.example.com/lvmcal/events",

@@ -110,9 +110,12 @@ def jobs_to_republish(limit: int = 100, *, all_queued: bool = False,
             rows = db.execute(stmt.order_by(Job.queued_at, Job.id).limit(limit)).all()
             return [tuple(r) for r in rows]
         stale = now - timedelta(seconds=s.stale_after_s)
+        # a job committed a moment ago is being sent by its own request: give that send its
+        # time (twice the publish timeout) before the reconciler sends a second message
+        grace = now - timedelta(seconds=2 * s.publish_timeout_s + 1)
         stmt = select(Job.id).where(or_(
             and_(Job.status == "queued",
-                 or_(Job.published_at.is_(None),
+                 or_(and_(Job.published_at.is_(None), Job.queued_at < grace),
                      Job.published_at < now - timedelta(seconds=republish_window_s()))),
             and_(Job.status == "running", Job.heartbeat_at < stale,
                  or_(Job.published_at.is_(None), Job.published_at < stale)),

@@ -164,11 +164,11 @@ def test_a_failed_commit_answers_503(client, monkeypatch):
 def test_a_value_the_database_cannot_store_is_422_not_500(client):
     r = client.post("/v1/networks", json={"id": "n4", "name": "with \u0000 NUL",
                                           "kind": "multilateration"})
-    # SQLite stores a NUL; PostgreSQL refuses it (DataError): the input's fault
-    assert r.status_code in (201, 422), r.text
-    if r.status_code == 422:
-        assert r.json()["type"].endswith("/invalid_value")
-        assert client.get("/v1/networks/n4").status_code == 404  # nothing stored
+    # refused by validation (control_character) before any database sees it; a value that
+    # only the database refuses (DataError) is 422 invalid_value (classification below)
+    assert r.status_code == 422, r.text
+    assert r.json()["errors"][0]["reason"] == "control_character", r.text
+    assert client.get("/v1/networks/n4").status_code == 404  # nothing stored
 
 
 class _PgError(Exception):

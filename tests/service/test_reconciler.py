@@ -67,7 +67,7 @@ def _backlog(n: int) -> list[str]:
             db.add(s)
             db.flush()
             j = Job(network_id="cell-r", session_id=s.id, kind="multilateration.selfcal",
-                    created_by="test")
+                    created_by="test", queued_at=utcnow() - timedelta(minutes=1))
             db.add(j)
             db.flush()
             ids.append(j.id)

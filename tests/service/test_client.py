@@ -70,6 +70,13 @@ def _run_queued(_seconds: float) -> None:
 def test_calibrate_review_activate_and_measure(http):
     api = LvmcalClient(http=http)
     reviewer = LvmcalClient(http=http, headers=REVIEWER)
+    from service.client import ApiError
+    from workers.heartbeat import RunnerHeartbeat
+
+    with pytest.raises(ApiError) as not_ready:  # no job runner has beaten yet
+        api.readiness()
+    assert not_ready.value.status == 503
+    RunnerHeartbeat("embedded", "jobs").beat(first=True)
     assert api.liveness() == {"status": "ok"} and api.readiness()["status"] == "ready"
     net = api.create_network(NETWORK_EXAMPLES["multilateration"]["value"])
     assert net["id"] == "cell-7" and api.get_network("cell-7")["kind"] == "multilateration"

@@ -2,25 +2,29 @@
 
 Run (from the repository root):
 
-    .venv/bin/python bench/bench_budgets.py                 # every kind, ~15-25 min
+    .venv/bin/python bench/bench_budgets.py                 # every kind, ~20-40 min
     .venv/bin/python bench/bench_budgets.py --kinds selfcal  # one kind
-    .venv/bin/python bench/bench_budgets.py --quick          # smoke run, small sizes
     .venv/bin/python bench/bench_budgets.py --limits         # only the cases at the limits
+    .venv/bin/python bench/bench_budgets.py --quick          # smoke run, small sizes
+    .venv/bin/python bench/bench_budgets.py --case '{"kind": "wmps.orientation", "r": 500, "t": 4}'
 
 Each case is one job as the service runs it: a fresh SQLite database in a temporary
-directory, the session uploaded through the API (``TestClient``, the same validation), then
-``service.usecases.jobs.execute_job`` in a *fresh* process (parse the stored body, the kind's
-runner with the options it uses, the JSON QA report, storing the result). Measured per case:
-wall time of ``execute_job`` and the peak resident memory of that process
-(``ru_maxrss``; a worker process holds the same imports). Cases above ``--timeout`` seconds
-are killed and reported as such.
+directory, the session uploaded through the API (``TestClient``: the same validation, so a
+case at the limits must be accepted by them), then ``service.usecases.jobs.execute_job`` in
+a *fresh* process (parse the stored body, the kind's runner with the options the service
+uses - data snooping, Monte Carlo, restarts -, the JSON QA report, storing the result).
+Measured per case: wall and CPU time of ``execute_job`` and the peak resident memory of
+that process (``ru_maxrss``; it holds the imports a worker holds). Cases above
+``--timeout`` seconds are killed and reported as such. Cases not marked ``limit`` run with
+every limit of :mod:`schemas.budgets` raised 1000-fold, to measure beyond them.
 
-For every kind the script prints the cases, the work units of each case under the cost
-model of :mod:`schemas.budgets` (the same function the upload validators use), a fit
-``seconds ~ a + b * work`` over the cases and the limit check: the cases at the limits
-(the largest accepted uploads, worst-case content) must finish within
-``TARGET_S`` = job_time_limit_s / 10 (60 s) with a peak below ``TARGET_MB``. Exit code 0
-when every limit case meets both.
+The script prints the cases with their work figure (:func:`schemas.budgets.work_of`: the
+count the kind's budget is stated in), a power-law fit ``cpu s ~ c * work^p`` per content
+class, and the limit check: the cases at the limits (the largest accepted uploads, with the
+worst content found) must take at most ``TARGET_S`` = job_time_limit_s / 10 = 60 s of CPU
+(the wall time on an idle core; the machine these ran on is shared, so wall time is printed
+but not judged) with a peak below ``TARGET_MB``. Exit code 0 when every limit case meets
+both.
 """
 
 from __future__ import annotations
@@ -330,99 +334,113 @@ def run_case(case: dict, timeout: float) -> dict:
 
 # --------------------------------------------------------------------------- the cases
 def cases(quick: bool) -> dict[str, list[dict]]:
-    """Cases per kind; ``limit: True`` marks the largest accepted uploads (worst content)."""
+    """Cases per kind: how the cost grows, and (``limit``) the largest uploads the limits
+    accept, with the worst content found (run with the real limits: they must be
+    accepted). ``class`` groups cases of one content for the fit."""
     K = B.LIMITS
-    sc = "multilateration.selfcal"
+    sc, ms, pl = "multilateration.selfcal", "multilateration.measure", "multilateration.plan"
+    wo, wm = "wmps.orientation", "wmps.measure"
     if quick:
         return {
-            "selfcal": [{"kind": sc, "m": 200, "n": 4}, {"kind": sc, "m": 400, "n": 8,
-                                                          "trials": 100, "gross": 4}],
-            "measure": [{"kind": "multilateration.measure", "m": 2000, "n": 4}],
-            "plan": [{"kind": "multilateration.plan", "targets": 50, "grid": 2000,
-                      "alternatives": 1}],
-            "orientation": [{"kind": "wmps.orientation", "r": 60, "t": 4}],
-            "wmps_measure": [{"kind": "wmps.measure", "r": 2000, "t": 4}],
+            "selfcal": [{"kind": sc, "m": 100, "n": 4, "class": "clean"},
+                        {"kind": sc, "m": 200, "n": 8, "trials": 100, "gross": 4,
+                         "class": "gross"}],
+            "measure": [{"kind": ms, "m": 2000, "n": 4}],
+            "plan": [{"kind": pl, "targets": 50, "grid": 2000, "alternatives": 1}],
+            "orientation": [{"kind": wo, "r": 60, "t": 4}],
+            "wmps_measure": [{"kind": wm, "r": 2000, "t": 4}],
         }
-    sel = K[sc]
-    m4 = sel.max_joint_targets  # every target of a 4-station network has redundancy 1
-    big8 = sel.max_readings // 8
-    out = {
+    sel, mea, pla = K[sc], K[ms], K[pl]
+    ori, wme = K[wo], K[wm]
+    m8 = sel.max_readings // 8  # the most targets of an 8-station network
+    w8 = sel.max_readings_without_nominal // 8  # the same without nominal stations
+    joint = sel.max_joint_targets
+    return {
         "selfcal": [
-            # clean data, 4..8 stations (false alarms of data snooping at alpha 0.001)
-            *[{"kind": sc, "m": m, "n": 4} for m in (100, 200, 400, m4)],
-            *[{"kind": sc, "m": m, "n": n} for n in (5, 6, 8)
-              for m in (500, 1000, 2000, sel.max_readings // n)],
-            # gross errors: snooping removes them one by one, each a re-solve
-            *[{"kind": sc, "m": m, "n": 8, "gross": g} for m, g in
-              ((1000, 100), (2000, 200), (big8, big8 * 8 // 100))],
-            {"kind": sc, "m": big8, "n": 8, "gross": big8 * 8 // 20, "robust": "huber"},
-            # 4 stations: joint target-set tests (local redundancy 1) with masking errors
-            *[{"kind": sc, "m": m, "n": 4, "gross": g} for m, g in
-              ((100, 3), (200, 3), (m4 // 2, 3), (m4, 2), (m4, 3), (m4, 6))],
-            # Monte Carlo
-            *[{"kind": sc, "m": m, "n": 8, "trials": t} for m, t in
-              ((200, 1000), (1000, 1000), (1000, 5000))],
-            {"kind": sc, "m": sel.max_trial_readings // (8 * 2000), "n": 8, "trials": 2000},
-            # the limits: largest accepted sessions with the worst content found
-            {"kind": sc, "m": big8, "n": 8, "gross": big8 * 8 // 10, "limit": True},
-            {"kind": sc, "m": sel.max_readings // 5, "n": 5,
-             "gross": sel.max_readings // 10, "limit": True},
-            {"kind": sc, "m": m4, "n": 4, "gross": 4, "limit": True},
-            {"kind": sc, "m": sel.max_trial_readings // (8 * 20_000), "n": 8,
-             "trials": 20_000, "limit": True},
-            {"kind": sc, "m": sel.max_readings // 8, "n": 8,
-             "trials": sel.max_trial_readings // sel.max_readings, "gross": 40,
+            *[{"kind": sc, "m": m, "n": 8, "class": "clean"} for m in (m8 // 4, m8 // 2, m8)],
+            *[{"kind": sc, "m": m, "n": 8, "gross": m * 8 // 20, "class": "gross 5 %"}
+              for m in (m8 // 4, m8 // 2, m8)],
+            *[{"kind": sc, "m": m, "n": 8, "gross": m * 8 // 10, "class": "gross 10 %"}
+              for m in (m8 // 4, m8 // 2)],
+            *[{"kind": sc, "m": m, "n": 8, "nominal": False, "class": "no nominal"}
+              for m in (w8 // 2, w8, m8)],
+            *[{"kind": sc, "m": m, "n": 8, "nominal": False, "gross": m * 8 // 10,
+               "class": "no nominal, gross 10 %"} for m in (w8 // 2, m8)],
+            {"kind": sc, "m": m8, "n": 8, "gross": m8 * 8 // 20, "robust": "huber",
+             "class": "huber"},
+            *[{"kind": sc, "m": m, "n": 4, "gross": 3, "class": "joint"}
+              for m in (joint // 3, 2 * joint // 3)],
+            *[{"kind": sc, "m": m8, "n": 8, "trials": t, "class": "monte carlo"}
+              for t in (100, 400)],
+            # the limits: the most readings with 10 % gross errors (no start explains
+            # them), with and without nominal stations, the most jointly tested targets (4
+            # and 5 stations, masking errors), the most Monte Carlo trial readings, 4
+            # stations without data snooping
+            {"kind": sc, "m": m8, "n": 8, "gross": m8 * 8 // 10, "limit": True},
+            {"kind": sc, "m": w8, "n": 8, "gross": w8 * 8 // 10, "nominal": False,
+             "limit": True},
+            {"kind": sc, "m": joint, "n": 4, "gross": 10, "limit": True},
+            {"kind": sc, "m": joint * 2, "n": 5, "gross": joint, "limit": True},
+            {"kind": sc, "m": m8, "n": 8, "trials": sel.max_trial_readings // (8 * m8),
+             "gross": 40, "limit": True},
+            {"kind": sc, "m": sel.max_readings // 4, "n": 4, "reject": False, "gross": 100,
              "limit": True},
         ],
         "measure": [
-            *[{"kind": "multilateration.measure", "m": m, "n": 8}
-              for m in (10_000, 100_000, 300_000)],
-            {"kind": "multilateration.measure", "m": 200_000, "n": 4},
-            {"kind": "multilateration.measure",
-             "m": K["multilateration.measure"].max_readings // 8, "n": 8, "limit": True},
-        ],
-        "plan": [
-            *[{"kind": "multilateration.plan", "targets": 100, "grid": g, "alternatives": 0}
-              for g in (10_000, 100_000, 500_000)],
-            {"kind": "multilateration.plan", "targets": 2000, "grid": 1000, "alternatives": 4},
-            {"kind": "multilateration.plan", "targets": 100, "grid": 100_000,
-             "alternatives": 8},
-            {"kind": "multilateration.plan", "targets": K["multilateration.plan"].max_targets,
-             "grid": 1000, "alternatives": 0, "limit": True},
-            {"kind": "multilateration.plan", "targets": 100, "alternatives": 16,
-             "grid": K["multilateration.plan"].max_grid_points // 17, "limit": True},
-        ],
-        "orientation": [
-            *[{"kind": "wmps.orientation", "r": r, "t": t} for r, t in
-              ((200, 4), (1000, 4), (4000, 4), (1000, 8), (2000, 8))],
-            {"kind": "wmps.orientation", "r": 200, "t": 4, "scans": 50},
-            {"kind": "wmps.orientation",
-             "r": K["wmps.orientation"].max_readings // (2 * 8), "t": 8, "limit": True},
-        ],
-        "wmps_measure": [
-            *[{"kind": "wmps.measure", "r": r, "t": 4} for r in (10_000, 100_000)],
-            {"kind": "wmps.measure", "r": 50_000, "t": 8},
-            {"kind": "wmps.measure", "r": K["wmps.measure"].max_readings // (2 * 8), "t": 8,
+            *[{"kind": ms, "m": m, "n": 8} for m in (10_000, 50_000)],
+            {"kind": ms, "m": min(mea.max_points, mea.max_readings // 8), "n": 8,
              "limit": True},
         ],
+        "plan": [
+            *[{"kind": pl, "targets": 100, "grid": g, "alternatives": 0}
+              for g in (10_000, 100_000)],
+            {"kind": pl, "targets": 100, "grid": pla.max_grid_points, "alternatives": 0,
+             "limit": True},
+            {"kind": pl, "targets": 100, "grid": pla.max_grid_points // 17,
+             "alternatives": 16, "limit": True},
+            {"kind": pl, "targets": pla.max_targets, "grid": 1331, "alternatives": 16,
+             "limit": True},
+        ],
+        "orientation": [
+            *[{"kind": wo, "r": r, "t": 4, "class": "clean"} for r in (100, 250, 500)],
+            *[{"kind": wo, "r": r, "t": 4, "gross": r * 8 // 10, "class": "gross 10 %"}
+              for r in (100, 250, 500)],
+            {"kind": wo, "r": 100, "t": 4, "scans": 50, "class": "scans"},
+            {"kind": wo, "r": ori.max_readings // 8, "t": 4,
+             "gross": ori.max_readings // 10, "limit": True},
+            {"kind": wo, "r": ori.max_readings // 16, "t": 8,
+             "gross": ori.max_readings // 10, "limit": True},
+        ],
+        "wmps_measure": [
+            *[{"kind": wm, "r": r, "t": 4} for r in (5_000, 15_000)],
+            {"kind": wm, "r": min(wme.max_receivers, wme.max_readings // 8), "t": 4,
+             "limit": True},
+            {"kind": wm, "r": wme.max_readings // 16, "t": 8, "limit": True},
+        ],
     }
-    return out
 
 
 # --------------------------------------------------------------------------- report
-def _fit(rows: list[dict]) -> tuple[float, float] | None:
-    pts = [(r["work"]["work"], r["cpu_s"]) for r in rows
-           if r.get("status") == "succeeded" and r.get("work")]
-    if len(pts) < 2:
-        return None
-    w, s = np.array(pts).T
-    A = np.stack([np.ones_like(w), w], 1)
-    (a, b), *_ = np.linalg.lstsq(A, s, rcond=None)
-    return float(a), float(b)
+def _fit(rows: list[dict]) -> list[str]:
+    """Per content class: cpu seconds ~ c * work^p (least squares in log-log)."""
+    out = []
+    classes: dict[str, list[tuple[float, float]]] = {}
+    for r in rows:
+        if r.get("status") in ("succeeded", "failed") and r.get("work") and \
+                r.get("cpu_s", 0) > 0 and not r.get("limit"):
+            classes.setdefault(r.get("class", "all"), []).append((r["work"]["work"],
+                                                                  r["cpu_s"]))
+    for name, pts in classes.items():
+        if len({w for w, _ in pts}) < 2:
+            continue
+        w, t = np.log(np.array(pts)).T
+        p, logc = np.polyfit(w, t, 1)
+        out.append(f"fit [{name}]: cpu s ~ {np.exp(logc):.3g} x work^{p:.2f}")
+    return out
 
 
 def _label(c: dict) -> str:
-    skip = {"kind", "limit"}
+    skip = {"kind", "limit", "class"}
     return " ".join(f"{k}={v}" for k, v in c.items() if k not in skip)
 
 
@@ -448,8 +466,8 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, numpy {np.__version__}, "
-          f"load {load[0]:.1f}; targets: limit cases <= {TARGET_S:g} s and "
-          f"<= {TARGET_MB:g} MB peak")
+          f"load {load[0]:.1f}; targets: limit cases <= {TARGET_S:g} s of CPU and "
+          f"<= {TARGET_MB:g} MB peak (wall time is printed too: it grows with the load)")
     ok = True
     everything = ({"cases": [json.loads(c) for c in args.case]} if args.case
                   else cases(args.quick))
@@ -467,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(r)
             tag = " [limit]" if case.get("limit") else ""
             err = r.get("error")
-            why = err.get("reason") if isinstance(err, dict) else err
+            why = err.get("reason") if isinstance(err, dict) else str(err)[-300:]
             main_work = (r.get("work") or {}).get("work", float("nan"))
             print(f"{_label(case) + tag:58s} {main_work:11.4g} "
                   f"{r.get('upload_s', float('nan')):7.2f} {r.get('wall_s', float('nan')):8.2f} "
@@ -475,15 +493,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r.get('peak_mb', float('nan')):8.0f}  {r['status']}"
                   + (f" ({why})" if err and r["status"] != "succeeded" else ""), flush=True)
             if case.get("limit"):
-                met = (r.get("wall_s", np.inf) <= TARGET_S
+                met = (r.get("cpu_s", np.inf) <= TARGET_S
                        and r.get("peak_mb", np.inf) <= TARGET_MB)
                 ok &= bool(met)
-        fit = _fit(rows)
-        if fit:
-            a, b = fit
-            print(f"fit: seconds ~ {a:.3g} + {b:.4g} x work")
-    print(f"\ntargets: {'met' if ok else 'NOT met'} (limit cases <= {TARGET_S:g} s, "
-          f"<= {TARGET_MB:g} MB)")
+        for line in _fit(rows):
+            print(line)
+    print(f"\ntargets: {'met' if ok else 'NOT met'} (limit cases <= {TARGET_S:g} s of CPU, "
+          f"<= {TARGET_MB:g} MB; load now {os.getloadavg()[0]:.1f})")
     return 0 if ok else 1
 
 

@@ -51,7 +51,10 @@ class SelfCalLimits:
       start explains (about 10 % gross errors): the engine then tries 84 start values in
       batches (time and memory ~ readings, ~0.15 MB per reading) after data snooping has
       removed up to 10 % of the readings one at a time, each a re-solve (~ readings
-      squared). Sessions without nominal stations take the same multistart route.
+      squared).
+    * ``max_readings_without_nominal``: the same when a station has no nominal position:
+      the engine then always searches start values (multistart), and with such data that
+      search is the costliest route measured.
     * ``max_trial_readings``: Monte Carlo trials x readings (the batched trials hold
       ~125 bytes per reading and trial).
     * ``max_joint_targets``: with ``reject_outliers``, targets of local redundancy 1 (4
@@ -63,6 +66,7 @@ class SelfCalLimits:
 
     max_targets: int
     max_readings: int
+    max_readings_without_nominal: int
     max_trial_readings: int
     max_joint_targets: int
 
@@ -86,21 +90,24 @@ class PlanLimits:
 
 @dataclass(frozen=True)
 class WmpsLimits:
-    """``wmps.orientation`` / ``wmps.measure``: receivers and plane readings (receivers x
-    transmitters x 2 planes, repeated scans counted once per scan)."""
+    """``wmps.orientation`` / ``wmps.measure``: receivers and plane observations (receivers
+    x transmitters x 2; repeated scans are averaged into one). The orientation's bundle
+    adjustment and its data snooping (up to 10 % of the observations removed one at a time,
+    each a new adjustment) grow with the observations squared; positioning is linear."""
 
     max_receivers: int
     max_readings: int
 
 
 LIMITS = {
-    "multilateration.selfcal": SelfCalLimits(max_targets=2_000, max_readings=4_000,
+    "multilateration.selfcal": SelfCalLimits(max_targets=1_000, max_readings=3_000,
+                                             max_readings_without_nominal=2_000,
                                              max_trial_readings=4_000_000,
-                                             max_joint_targets=400),
+                                             max_joint_targets=300),
     "multilateration.measure": MeasureLimits(max_points=150_000, max_readings=1_200_000),
-    "multilateration.plan": PlanLimits(max_targets=2_000, max_grid_points=1_000_000),
-    "wmps.orientation": WmpsLimits(max_receivers=2_000, max_readings=8_000),
-    "wmps.measure": WmpsLimits(max_receivers=30_000, max_readings=480_000),
+    "multilateration.plan": PlanLimits(max_targets=20_000, max_grid_points=1_000_000),
+    "wmps.orientation": WmpsLimits(max_receivers=3_000, max_readings=6_000),
+    "wmps.measure": WmpsLimits(max_receivers=30_000, max_readings=240_000),
 }
 
 
@@ -223,10 +230,8 @@ def work_of(kind: str, data) -> dict[str, float]:
         return {"work": grid * layouts, "targets": len(data.targets), "layouts": layouts,
                 "grid_points": grid * layouts}
     if kind in ("wmps.orientation", "wmps.measure"):
-        cells = 0
-        for r in data.receivers:
-            scans = getattr(r, "scans", None)
-            cells += sum(2 * len(x) for x in scans) if scans is not None else 2 * len(r.angles)
-        return {"work": cells if kind == "wmps.orientation" else len(data.receivers),
-                "receivers": len(data.receivers), "plane_readings": cells}
+        planes = sum(2 * len(r.angles if getattr(r, "scans", None) is None else r.scans[0])
+                     for r in data.receivers)
+        return {"work": planes if kind == "wmps.orientation" else len(data.receivers),
+                "receivers": len(data.receivers), "plane_observations": planes}
     return {"work": 0}

@@ -198,7 +198,8 @@ class MultilaterationSelfCalData(Strict):
                 {"got": len(self.absolute), "want": len(self.lengths)},
             )
         total, per_target = _check_selfcal_counts(self.lengths, self.absolute, n)
-        _check_selfcal_budget(total, per_target, self.options)
+        _check_selfcal_budget(total, per_target, self.options,
+                              all(s.nominal is not None for s in self.stations))
         return self
 
 
@@ -240,8 +241,8 @@ def _check_selfcal_counts(lengths: list[list], absolute: list[list] | None, n: i
     return total, per_target
 
 
-def _check_selfcal_budget(readings: int, per_target: list[int],
-                          options: SelfCalOptionsIn) -> None:
+def _check_selfcal_budget(readings: int, per_target: list[int], options: SelfCalOptionsIn,
+                          nominal: bool) -> None:
     """The work budget of a self-calibration (docs/limits.md): readings (the solve and the
     worst case of data snooping, one re-solve per removal), Monte Carlo trials x readings,
     and, with data snooping, the targets tested jointly (local redundancy 1)."""
@@ -250,6 +251,12 @@ def _check_selfcal_budget(readings: int, per_target: list[int],
                       "{limit} one self-calibration job may hold (its solve and data "
                       "snooping must finish well inside the job time limit): " + _SPLIT,
                       got=readings, limit=_SELFCAL.max_readings)
+    if not nominal and readings > _SELFCAL.max_readings_without_nominal:
+        raise _budget("lengths", "{got} readings without a nominal position for every station "
+                      "are more than the {limit} one job may hold: without them the engine "
+                      "searches for start values (multistart), whose cost grows with the "
+                      "readings; give data.stations[].nominal, or split the session",
+                      got=readings, limit=_SELFCAL.max_readings_without_nominal)
     trials = options.monte_carlo_trials
     if trials * readings > _SELFCAL.max_trial_readings:
         raise _budget("options.monte_carlo_trials", "{trials} Monte Carlo trials x {got} "
@@ -514,19 +521,23 @@ class WmpsOrientationData(Strict):
 
 
 def _check_wmps_readings(receivers: list, limit: int, what: str) -> None:
-    """Plane readings of the receivers (repeated scans one by one) within the budget."""
-    cells = 0
+    """Plane observations (receivers x transmitters x 2: repeated scans are averaged into
+    one observation per plane before the adjustment) within the budget; every scan cell
+    within the session's cells."""
+    planes = cells = 0
     for r in receivers:
         scans = getattr(r, "scans", None)
         if scans is not None:
+            planes += 2 * len(scans[0])
             cells += sum(2 * len(s) for s in scans)
-        elif r.angles is not None:
+        else:
+            planes += 2 * len(r.angles)
             cells += 2 * len(r.angles)
     _check_cells(cells, "receivers")
-    if cells > limit:
-        raise _budget("receivers", "{got} plane readings (receivers x transmitters x 2, "
-                      "repeated scans one by one) are more than the {limit} one {what} job "
-                      "may hold: split the session", got=cells, limit=limit, what=what)
+    if planes > limit:
+        raise _budget("receivers", "{got} plane observations (receivers x transmitters x 2) "
+                      "are more than the {limit} one {what} job may hold: split the session",
+                      got=planes, limit=limit, what=what)
 
 
 class ReferenceReceiver(Strict):

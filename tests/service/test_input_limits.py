@@ -223,20 +223,36 @@ def test_huge_coordinates_sigmas_and_version_numbers_answer_422(client, network)
 def test_selfcal_readings_budget_refuses_one_row_more_than_the_limit(client, network):
     m = SELFCAL.max_readings // 8
     L = _lengths(m + 1, RING8)
-    r, before = _post_json(client, selfcal_upload(network, L[:m], 0.001))
+    r, before = _post_json(client, selfcal_upload(network, L[:m], 0.001, nominal=RING8))
     assert r.status_code == 202, r.text[:500]  # 8 x m readings: exactly at the budget
-    r, before = _post_json(client, selfcal_upload(network, L, 0.001))
+    r, before = _post_json(client, selfcal_upload(network, L, 0.001, nominal=RING8))
     e = _refused(r, before, "data.lengths", "work_budget_exceeded")
     assert f"{8 * (m + 1):,} readings" in e["message"]
     assert f"{SELFCAL.max_readings:,}" in e["message"] and "split the session" in e["message"]
 
 
-def test_selfcal_monte_carlo_budget_names_the_trials(client, network):
-    L = _lengths(500, RING8)  # 4,000 readings
-    most = SELFCAL.max_trial_readings // 4000
-    r, _ = _post_json(client, selfcal_upload(network, L, 0.001, monte_carlo_trials=most))
+def test_selfcal_without_nominal_stations_has_a_smaller_readings_budget(client, network):
+    m = SELFCAL.max_readings_without_nominal // 8
+    L = _lengths(m + 1, RING8)
+    r, _ = _post_json(client, selfcal_upload(network, L[:m], 0.001))
     assert r.status_code == 202, r.text[:500]
-    r, before = _post_json(client, selfcal_upload(network, L, 0.001,
+    r, before = _post_json(client, selfcal_upload(network, L, 0.001))
+    e = _refused(r, before, "data.lengths", "work_budget_exceeded")
+    assert "without a nominal position for every station" in e["message"]
+    assert f"{SELFCAL.max_readings_without_nominal:,}" in e["message"]
+    # the same readings with nominal stations are within the budget
+    r, _ = _post_json(client, selfcal_upload(network, L, 0.001, nominal=RING8))
+    assert r.status_code == 202, r.text[:500]
+
+
+def test_selfcal_monte_carlo_budget_names_the_trials(client, network):
+    m = SELFCAL.max_readings // 8
+    L = _lengths(m, RING8)
+    most = SELFCAL.max_trial_readings // (8 * m)
+    r, _ = _post_json(client, selfcal_upload(network, L, 0.001, nominal=RING8,
+                                             monte_carlo_trials=most))
+    assert r.status_code == 202, r.text[:500]
+    r, before = _post_json(client, selfcal_upload(network, L, 0.001, nominal=RING8,
                                                   monte_carlo_trials=most + 1))
     e = _refused(r, before, "data.options.monte_carlo_trials", "work_budget_exceeded")
     assert f"at most {most:,} trials" in e["message"]
@@ -257,13 +273,13 @@ def test_four_station_targets_are_limited_for_the_joint_tests_of_data_snooping(c
     r, _ = _post_json(client, selfcal_upload(network, L, 0.001, reject_outliers=False))
     assert r.status_code == 202, r.text[:500]
     # 5 stations: targets that snooping's removals (10 % of the readings) can bring down
-    # to 4 readings count too: 60 targets with 4 readings + 374 of the 700 with 5
-    L = _lengths(760, RING8[:5])
-    L[700:, 0] = np.nan
-    r, before = _post_json(client, selfcal_upload(network, L, 0.001))
+    # to 4 readings count too: 60 targets with 4 readings + 284 of the 520 with 5
+    L = _lengths(580, RING8[:5])
+    L[520:, 0] = np.nan
+    r, before = _post_json(client, selfcal_upload(network, L, 0.001, nominal=RING8[:5]))
     e = _refused(r, before, "data.lengths", "work_budget_exceeded")
-    for part in ("434 targets may be tested jointly", "60 with exactly 4 readings",
-                 "374 that its removals"):
+    for part in ("344 targets may be tested jointly", "60 with exactly 4 readings",
+                 "284 that its removals"):
         assert part in e["message"], e["message"]
 
 
@@ -305,14 +321,17 @@ def test_wmps_receivers_and_plane_readings_are_limited(client):
         r, before = _post_json(client, _wmps_body("w", kind, [{}] * (most + 1)))
         e = _refused(r, before, "data.receivers", "too_many_receivers")
         assert f"{most + 1:,} receivers" in e["message"]
-    # plane readings (receivers x 4 transmitters x 2): repeated scans count one by one
+    # plane observations: receivers x 4 transmitters x 2 (repeated scans averaged into one)
     pair = [[1.0, 2.0]] * 4
-    n = ORIENT.max_readings // (8 * 10_000) + 1
-    body = _wmps_body("w", "wmps.orientation", [{"id": f"R{k}", "scans": [pair] * 10_000}
-                                                for k in range(n)])
-    r, before = _post_json(client, body)
+    n = ORIENT.max_readings // 8
+    receivers = [{"id": f"R{k}", "angles": pair} for k in range(n - 1)]
+    receivers.append({"id": "S", "scans": [pair] * 1000})
+    r, _ = _post_json(client, _wmps_body("w", "wmps.orientation", receivers))
+    assert r.status_code == 202, r.text[:500]  # at the budget, 1,000 scans of one receiver
+    receivers.append({"id": "one-more", "angles": pair})
+    r, before = _post_json(client, _wmps_body("w", "wmps.orientation", receivers))
     e = _refused(r, before, "data.receivers", "work_budget_exceeded")
-    assert f"{8 * 10_000 * n:,} plane readings" in e["message"]
+    assert f"{8 * (n + 1):,} plane observations" in e["message"]
 
 
 def test_every_limit_is_documented_with_its_value():

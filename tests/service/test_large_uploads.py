@@ -25,7 +25,7 @@ def test_a_large_upload_is_validated_out_of_process(client, network, monkeypatch
     # the largest self-calibration the work budget accepts is below the inline limit, so
     # the limit is lowered here: what is tested is the route through the parser process
     monkeypatch.setattr(parsing, "INLINE_LIMIT", 32 * 1024)
-    body = _body(network, 1000)
+    body = _body(network, 700)
     raw = json.dumps(body).encode()
     assert len(raw) > parsing.INLINE_LIMIT
     r = client.post("/v1/sessions", content=raw, headers={"Content-Type": "application/json"})
@@ -33,12 +33,12 @@ def test_a_large_upload_is_validated_out_of_process(client, network, monkeypatch
     assert parsing._pool is not None  # it went through the parser process
     assert client.get(f"/v1/sessions/{r.json()['session_id']}/raw").content == raw
     # an error deep inside a large body is named exactly, and nothing is stored
-    body["data"]["lengths"][743][2] = "x"
+    body["data"]["lengths"][543][2] = "x"
     before = _counts()
     r = client.post("/v1/sessions", json=body)
     assert r.status_code == 422
     assert r.headers["content-type"].startswith("application/problem+json")
-    assert "data.lengths[743][2]" in {e["field"] for e in r.json()["errors"]}, r.json()
+    assert "data.lengths[543][2]" in {e["field"] for e in r.json()["errors"]}, r.json()
     assert _counts() == before
 
 

@@ -62,7 +62,7 @@ def _not_tiny(value: float) -> float:
 #: a standard uncertainty: > 0, within 1e-12 .. 1e6 units (its inverse square stays finite)
 Sigma = Annotated[float, Field(gt=0, le=MAX_SIGMA, allow_inf_nan=False),
                   AfterValidator(_not_tiny)]
-Row = Annotated[list[Reading], Field(max_length=2 * MAX_STATIONS)]
+Row = Annotated[list[Reading], Field(max_length=MAX_STATIONS)]
 
 
 def _fmt(n: float) -> str:
@@ -176,7 +176,8 @@ class MultilaterationSelfCalData(Strict):
         description="Relative interferometer lengths l_ij = |P_j-B_i| - |P_0-B_i|, rows = targets. "
                     "Work budget (docs/limits.md): at most "
                     f"{_SELFCAL.max_targets:,} targets and {_SELFCAL.max_readings:,} readings "
-                    "(relative + absolute).",
+                    f"(relative + absolute; {_SELFCAL.max_readings_without_nominal:,} "
+                    "without a nominal for every station).",
     )
     absolute: SelfCalTable | None = Field(
         None, description="Optional ADM absolute distances |P_j - B_i|, same shape as lengths."
@@ -491,8 +492,8 @@ class WmpsOrientationData(Strict):
     receivers: _table(OrientationReceiver, _ORIENT.max_receivers, "too_many_receivers",
                       "receivers", "split the session") = Field(
         min_length=1, description=f"At most {_ORIENT.max_receivers:,} receivers and "
-        f"{_ORIENT.max_readings:,} plane readings, repeated scans counted one by one "
-        "(docs/limits.md).")
+        f"{_ORIENT.max_readings:,} plane observations (receivers x transmitters x 2; "
+        "repeated scans are averaged into one) (docs/limits.md).")
     scale_bars: _table(ScaleBar, 10_000, "too_many_scale_bars", "scale bars",
                        "split the session") = Field(default_factory=list)
     sigma_angle: Sigma = Field(description="Scan-angle noise of one scan (k=1), "
@@ -555,7 +556,8 @@ class WmpsMeasureData(Strict):
     receivers: _table(ReceiverObservation, _WMEASURE.max_receivers, "too_many_receivers",
                       "receivers", "split the session into several measurements") = Field(
         min_length=1, description=f"At most {_WMEASURE.max_receivers:,} receivers and "
-        f"{_WMEASURE.max_readings:,} plane readings (docs/limits.md).")
+        f"{_WMEASURE.max_readings:,} plane observations (receivers x transmitters x 2) "
+        "(docs/limits.md).")
     weighting: Literal["dynamic-nearest", "dynamic-idw", "unweighted", "linear"] = (
         "dynamic-nearest"
     )

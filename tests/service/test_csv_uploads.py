@@ -382,6 +382,51 @@ def test_oversized_multipart_and_plain_csv_are_refused(client, network):
     assert _counts() == before
 
 
+def _measure_meta(network: str, stations: int = 4) -> bytes:
+    return json.dumps({"network_id": network, "kind": "multilateration.measure",
+                       "measured_at": "2026-12-01T08:00:00Z", "operator": "test",
+                       "data": {"station_ids": [f"B{i + 1}" for i in range(stations)],
+                                "sigma": 0.001}}).encode()
+
+
+def test_a_table_of_too_many_cells_is_refused_before_its_cells_are_read(client, network):
+    from schemas.budgets import MAX_CELLS
+
+    ids = [f"B{i + 1}" for i in range(64)]
+    rows = MAX_CELLS // 64 + 1
+    text = "target," + ",".join(ids) + "\n" + "".join(f"{j:x}," + "," * 63 + "\n"
+                                                    for j in range(rows))
+    before = _counts()
+    r = _post(client, _multipart([("session", None, _measure_meta(network, 64)),
+                                  ("lengths", "text/csv", text.encode())]))
+    assert r.status_code == 422, r.text[:300]
+    assert r.json()["errors"] == [{"field": "lengths.csv", "reason": "too_many_cells",
+                                   "message": f"{rows:,} rows x 64 columns is more than "
+                                              f"{MAX_CELLS:,} readings in one table; split "
+                                              "the session"}]
+    assert _counts() == before
+
+
+def test_model_errors_of_a_large_csv_table_are_capped_and_counted(client, network):
+    """Numbers the CSV reader accepts but the models refuse (beyond +-1e9 length units)
+    are listed like those of a JSON table: the first 100, then the count of the rest."""
+    from schemas.budgets import MAX_ERRORS
+
+    rows = 30_000
+    text = _HEADER + "".join(f"P{j},1e300,2,-1e300,4\n" for j in range(rows))
+    before = _counts()
+    r = _post(client, _multipart([("session", None, _measure_meta(network)),
+                                  ("lengths", "text/csv", text.encode())]))
+    assert r.status_code == 422, r.text[:300]
+    errors = r.json()["errors"]
+    assert len(r.content) < 100_000 and len(errors) == MAX_ERRORS + 1
+    assert [(e["field"], e["reason"]) for e in errors[:2]] == [
+        ("data.lengths[0][0]", "less_than_equal"), ("data.lengths[0][2]", "greater_than_equal")]
+    assert errors[-1]["reason"] == "more_errors"
+    assert f"{2 * rows - MAX_ERRORS:,} more errors" in errors[-1]["message"]
+    assert _counts() == before
+
+
 def test_openapi_documents_the_multipart_form(client):
     spec = client.get("/openapi.json").json()
     content = spec["paths"]["/v1/sessions"]["post"]["requestBody"]["content"]

@@ -23,6 +23,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from schemas.budgets import MAX_ERRORS, more_errors
 from schemas.sessions import SESSION_KINDS
 from service.audit.settings import AuditKeyError
 from service.usecases.errors import UseCaseError
@@ -170,7 +171,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
         errs = validation_errors(list(exc.errors()))
-        return problem(422, "Invalid request", detail=f"{len(errs)} invalid field(s): "
+        n = len(errs)  # listed up to MAX_ERRORS, the rest counted (like uploads)
+        errs = errs[:MAX_ERRORS] + ([more_errors(n - MAX_ERRORS)] if n > MAX_ERRORS else [])
+        return problem(422, "Invalid request", detail=f"{n} invalid field(s): "
                        + "; ".join(f"{e['field']}: {e['message']}" for e in errs[:5]),
                        instance=request.url.path, errors=errs,
                        type_=TYPE_BASE + "validation")

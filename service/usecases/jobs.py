@@ -27,10 +27,13 @@ import time
 from dataclasses import dataclass
 from datetime import timedelta
 
+import numpy as np
+from pydantic import ValidationError
 from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
 
 from metrology.errors import MetrologyError
+from schemas.csv_tables import TableError
 from service.audit import append_event
 from service.db.engine import unit_of_work
 from service.db.models import (
@@ -173,6 +176,13 @@ def execute_job(job_id: str, worker: str,
     except MetrologyError as exc:
         err = {"reason": exc.reason, "message": exc.message, "field": exc.field}
         return _fail(claim, err)
+    except np.linalg.LinAlgError as exc:  # the data, not the worker: retrying cannot help
+        return _fail(claim, {"reason": "numerically_singular", "message": "the adjustment "
+                             f"could not be computed ({exc}); check the sigmas and the units "
+                             "of the readings"})
+    except (ValidationError, TableError) as exc:  # stored under older, looser limits
+        return _fail(claim, {"reason": "stored_session_invalid", "message": "the stored "
+                             f"session no longer validates: {str(exc)[:500]}"})
     except timeout_errors:
         return _fail(claim, {"reason": "time_limit",
                              "message": f"job exceeded its {settings.job_time_limit_s:g} s limit"})

@@ -39,6 +39,15 @@ class Settings(BaseSettings):
     max_queued_jobs: int = Field(
         5000, ge=0, description="Back-pressure: uploads answer 503 queue_full with Retry-After "
         "while this many jobs are queued (0 = no limit).")
+    console_session_hours: float = Field(
+        8.0, gt=0, description="Web console: a sign-in lasts at most this long (and never past "
+        "its API key's expiry).")
+    console_idle_minutes: float = Field(
+        60.0, gt=0, description="Web console: a session unused this long is signed out.")
+    console_secure_cookies: bool = Field(
+        True, description="Web console: mark the session cookie Secure (sent over HTTPS only; "
+        "browsers accept it from http://localhost and http://127.0.0.1 too). Only turn off "
+        "for a plain-HTTP test bench.")
     poll_interval_s: float = Field(0.25, description="Embedded runner idle poll period, seconds.")
 
     reports_pdf: bool = Field(

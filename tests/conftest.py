@@ -22,7 +22,7 @@ PG_URL = os.environ.get("LVMCAL_TEST_DATABASE_URL")
 BROKER_URL = os.environ.get("LVMCAL_TEST_BROKER_URL")
 _TABLES = ("artifacts", "results", "jobs", "calibration_versions", "sessions", "audit_events",
            "networks", "api_keys", "webhook_attempts", "webhook_deliveries",
-           "webhook_subscriptions", "runners")
+           "webhook_subscriptions", "runners", "console_sessions")
 
 
 def alembic_upgrade(url: str) -> None:

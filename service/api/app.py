@@ -95,6 +95,9 @@ def create_app(*, reconciler: bool | None = None) -> FastAPI:
 
     openapi.install(app)
     _install_docs(app)
+    from service import console
+
+    console.install(app)
     return app
 
 

@@ -334,3 +334,23 @@ class Runner(Base):
 
 # webhook subscriptions and deliveries (their own module; part of the same metadata)
 from service.db import webhook_models as _webhook_models  # noqa: E402,F401
+
+
+class ConsoleSession(Base):
+    """A signed-in web console session (migration 0010; :mod:`service.console.auth`).
+
+    The browser holds a random token in an HttpOnly cookie; the row is found by the token's
+    SHA-256 (``id``), so the database never holds a usable token. The session acts as the
+    API key it was opened with: a revoked or expired key ends it at the next request. It
+    ends when signed out (``ended_at``), ``expires_at`` passes (absolute lifetime) or it is
+    idle longer than the console's idle timeout (``last_seen_at``).
+    """
+
+    __tablename__ = "console_sessions"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)  # sha256(token) hex
+    key_id: Mapped[str] = mapped_column(ForeignKey("api_keys.id"), index=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from itertools import pairwise
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -83,4 +84,37 @@ def drift_timeline(db: Session, network_id: str, *, statuses: list[str] | None =
     out["stations"] = [{"station": k, "points": pts,
                         "drift_detected": any(p["significant"] for p in pts)}
                        for k, pts in series.items()]
+    return out
+
+
+def consecutive_drift(db: Session, network_id: str, *, last: int = 20, alpha: float = 0.05,
+                      correction: Correction = "bonferroni") -> dict[str, Any]:
+    """Per station: the change between each version and the one before it (the newest
+    ``last`` versions of the newest version's kind), each pair tested as in
+    :func:`diff_versions`. Lengths in mm (the versions' unit)."""
+    versions = versions_with_covariance(db, network_id)
+    kind = versions[-1].kind if versions else None
+    versions = [v for v in versions if v.kind == kind][-last:]
+    out: dict[str, Any] = {"network_id": network_id, "alpha": alpha, "correction": correction,
+                           "kind": kind, "versions": [version_ref(v) for v in versions],
+                           "pairs": [], "stations": []}
+    series: dict[str, list[dict[str, Any]]] = {}
+    prev = extracted(versions[0]) if versions else None
+    for a, b in pairwise(versions):
+        cur = extracted(b)
+        res = compare(prev, cur, alpha=alpha, correction=correction)
+        out["pairs"].append({"from": a.number, "to": b.number, "notes": res["notes"]})
+        for s in res["stations"]:
+            if not s["tested"]:
+                continue
+            series.setdefault(s["station"], []).append({
+                "from": a.number, "to": b.number, "change": s["change"],
+                "u_change": s["u_change"], "components": s["components"],
+                "distance": s.get("distance"), "u_distance": s.get("u_distance"),
+                "mahalanobis": s["mahalanobis"], "dof": s["dof"], "p_value": s["p_value"],
+                "significant": s["significant"]})
+        prev = cur
+    out["stations"] = [{"station": k, "steps": steps,
+                        "drift_detected": any(p["significant"] for p in steps)}
+                       for k, steps in series.items()]
     return out

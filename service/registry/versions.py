@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Select, select
+from sqlalchemy import Select, and_, func, select
 from sqlalchemy.orm import Session, undefer
 
 import metrology
@@ -214,6 +214,32 @@ def versions_with_covariance(db: Session, network_id: str,
     if statuses:
         stmt = stmt.where(CalibrationVersion.status.in_(statuses))
     return list(db.execute(stmt).scalars())
+
+
+def versions_overview(db: Session, network_ids: list[str]) -> dict[str, dict[str, Any]]:
+    """Per network id: ``active`` and ``latest`` version (each None or a dict of number,
+    status and qa_verdict), in two queries whatever the number of networks."""
+    out: dict[str, dict[str, Any]] = {n: {"active": None, "latest": None} for n in network_ids}
+    if not network_ids:
+        return out
+    cols = (CalibrationVersion.network_id, CalibrationVersion.number, CalibrationVersion.status,
+            CalibrationVersion.qa_verdict)
+
+    def brief(row) -> dict[str, Any]:
+        return {"number": row.number, "status": row.status, "qa_verdict": row.qa_verdict}
+
+    for row in db.execute(select(*cols).where(CalibrationVersion.network_id.in_(network_ids),
+                                              CalibrationVersion.status == "active")):
+        out[row.network_id]["active"] = brief(row)
+    newest = (select(CalibrationVersion.network_id, func.max(CalibrationVersion.number)
+                     .label("number"))
+              .where(CalibrationVersion.network_id.in_(network_ids))
+              .group_by(CalibrationVersion.network_id).subquery())
+    for row in db.execute(select(*cols).join(newest, and_(
+            CalibrationVersion.network_id == newest.c.network_id,
+            CalibrationVersion.number == newest.c.number))):
+        out[row.network_id]["latest"] = brief(row)
+    return out
 
 
 def _require_network(db: Session, network_id: str) -> Network:

@@ -25,7 +25,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 import numpy as np
 from pydantic import ValidationError
@@ -46,6 +46,8 @@ from service.registry.versions import create_version, qa_of_report
 from service.settings import get_settings
 from service.usecases.compute import Outcome, compute_job
 from service.usecases.errors import NotFound
+from service.usecases.pagination import decode_cursor, encode_cursor
+from service.usecases.scope import site_network_ids
 
 log = logging.getLogger(__name__)
 
@@ -321,3 +323,24 @@ def get_job(db: Session, job_id: str) -> Job:
 
 def get_result(db: Session, job_id: str) -> JobResult | None:
     return db.execute(select(JobResult).where(JobResult.job_id == job_id)).scalar_one_or_none()
+
+
+def list_jobs(db: Session, *, site: str, network_id: str | None = None,
+              status: str | None = None, kind: str | None = None, limit: int = 50,
+              cursor: str | None = None) -> tuple[list[Job], str | None]:
+    """The site's jobs, newest first, one keyset page: (rows, next_cursor or None)."""
+    stmt = (select(Job).where(Job.network_id.in_(site_network_ids(site)))
+            .order_by(Job.created_at.desc(), Job.id.desc()).limit(limit))
+    if kind:
+        stmt = stmt.where(Job.kind == kind)
+    if network_id:
+        stmt = stmt.where(Job.network_id == network_id)
+    if status:
+        stmt = stmt.where(Job.status == status)
+    if cursor:
+        at, after_id = decode_cursor(cursor, datetime, str)
+        stmt = stmt.where(or_(Job.created_at < at, and_(Job.created_at == at,
+                                                        Job.id < after_id)))
+    rows = list(db.execute(stmt).scalars())
+    last = rows[-1] if len(rows) == limit else None
+    return rows, encode_cursor(last.created_at, last.id) if last is not None else None

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from contextlib import contextmanager
-from datetime import datetime
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from sqlalchemy import and_, func, or_, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, undefer
 
 from schemas.csv_tables import is_multipart
@@ -23,11 +22,12 @@ from service.db.models import CalibrationVersion, Job, JobResult, MeasurementSes
 from service.dispatch import publish_job
 from service.security import Actor, requires
 from service.settings import get_settings
+from service.usecases import jobs as jobs_uc
 from service.usecases import sessions as sessions_uc
 from service.usecases.errors import Unprocessable
-from service.usecases.pagination import Cursor, decode_cursor, encode_cursor
+from service.usecases.pagination import Cursor
 from service.usecases.reports import report_state
-from service.usecases.scope import site_network_ids, visible_job, visible_session
+from service.usecases.scope import visible_job, visible_session
 
 router = APIRouter(tags=["sessions and jobs"])
 _CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
@@ -210,23 +210,8 @@ def list_jobs(network_id: str | None = Query(None, max_length=64),
               limit: int = Query(50, ge=1, le=500), cursor: Cursor = None,
               db: Session = Depends(db_session),
               actor: Actor = Depends(requires("read"))) -> JobList:
-    stmt = (select(Job).where(Job.network_id.in_(site_network_ids(actor.site)))
-            .order_by(Job.created_at.desc(), Job.id.desc()).limit(limit))
-    if kind:
-        stmt = stmt.where(Job.kind == kind)
-    if network_id:
-        stmt = stmt.where(Job.network_id == network_id)
-    if status_:
-        stmt = stmt.where(Job.status == status_)
-    if cursor:
-        at, after_id = decode_cursor(cursor, datetime, str)
-        stmt = stmt.where(or_(Job.created_at < at, and_(Job.created_at == at,
-                                                        Job.id < after_id)))
-    rows = list(db.execute(stmt).scalars())
-    nxt = None
-    if len(rows) == limit:
-        last = rows[-1]
-        nxt = encode_cursor(last.created_at, last.id)
+    rows, nxt = jobs_uc.list_jobs(db, site=actor.site, network_id=network_id, status=status_,
+                                  kind=kind, limit=limit, cursor=cursor)
     return JobList(items=jobs_out(db, rows), next_cursor=nxt)
 
 

@@ -134,7 +134,9 @@ def _artifact(db: Session, name: str, *, job_id: str | None = None,
     return db.execute(stmt).scalar_one_or_none()
 
 
-def _job_report(job_id: str, fmt: Fmt | None, request: Request, db: Session) -> Response:
+def job_report_response(job_id: str, fmt: Fmt | None, request: Request,
+                        db: Session) -> Response:
+    """A job's report in ``fmt`` (or the problem saying why not); also used by the console."""
     job = jobs_uc.get_job(db, job_id)
     if fmt is None:
         return problem(406, "Not acceptable", detail="reports are available as "
@@ -189,8 +191,10 @@ def _failed_job_report(job: Job, fmt: Fmt, stem: str, db: Session) -> Response:
     return _send(fmt, content, stem)
 
 
-def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Request,
-                    db: Session) -> Response:
+def version_report_response(network_id: str, number: int, fmt: Fmt | None,
+                            request: Request, db: Session) -> Response:
+    """A version's report in ``fmt`` with its current state (or the problem saying why
+    not); the console shows exactly these bytes."""
     v = db.execute(select(CalibrationVersion).where(CalibrationVersion.network_id == network_id,
                                                     CalibrationVersion.number == number)
                    ).scalar_one_or_none()
@@ -234,7 +238,7 @@ def _version_report(network_id: str, number: int, fmt: Fmt | None, request: Requ
 @router.get("/jobs/{job_id}/report", responses=_RESPONSES, dependencies=[Depends(job_in_site)],
             summary="A finished job's QA report (Accept: JSON, HTML or PDF)")
 def get_job_report(job_id: str, request: Request, db: Session = Depends(db_session)):
-    return _job_report(job_id, negotiate(request.headers.get("accept")), request, db)
+    return job_report_response(job_id, negotiate(request.headers.get("accept")), request, db)
 
 
 @router.get("/jobs/{job_id}/report.{fmt}", responses=_RESPONSES,
@@ -242,7 +246,7 @@ def get_job_report(job_id: str, request: Request, db: Session = Depends(db_sessi
             summary="A finished job's QA report in the named format")
 def get_job_report_as(job_id: str, fmt: Fmt, request: Request,
                       db: Session = Depends(db_session)):
-    return _job_report(job_id, fmt, request, db)
+    return job_report_response(job_id, fmt, request, db)
 
 
 @router.get("/networks/{network_id}/versions/{number}/report", responses=_RESPONSES,
@@ -250,7 +254,7 @@ def get_job_report_as(job_id: str, fmt: Fmt, request: Request,
             summary="A calibration version's QA report (Accept: JSON, HTML or PDF)")
 def get_version_report(network_id: str, number: VersionNumber, request: Request,
                        db: Session = Depends(db_session)):
-    return _version_report(network_id, number, negotiate(request.headers.get("accept")),
+    return version_report_response(network_id, number, negotiate(request.headers.get("accept")),
                            request, db)
 
 
@@ -259,4 +263,4 @@ def get_version_report(network_id: str, number: VersionNumber, request: Request,
             summary="A calibration version's QA report in the named format")
 def get_version_report_as(network_id: str, number: VersionNumber, fmt: Fmt,
                           request: Request, db: Session = Depends(db_session)):
-    return _version_report(network_id, number, fmt, request, db)
+    return version_report_response(network_id, number, fmt, request, db)

@@ -1,0 +1,315 @@
+"""The web console in a real headless browser, against a live ``lvmcal serve``.
+
+Keys of site plant-a: Sam (submitter), Rita (reviewer), Rob (submitter and reviewer: he
+reviews others' work but uploads too); of site plant-b: Bea (admin). Sam uploads two
+self-calibrations of cell-a (two versions that pass) and one of cell-f, whose tolerances
+are too tight for it to pass; Rob uploads a third of cell-a. Then, in the browser: sign in,
+open a network, read a version's report, approve and activate as a reviewer (refused as a
+submitter, refused for one's own version, an override for the FAIL), see the drift, compare
+versions, filter jobs, verify the audit chain, and site B sees nothing of site A. A
+screenshot is taken of each page.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import httpx
+import numpy as np
+import pytest
+
+from service.db.engine import unit_of_work
+from service.keys import create_key
+from tests.integration.conftest import free_port, start_serve, wait_for
+from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
+
+pytestmark = pytest.mark.timeout(600)
+
+#: POST a review form from inside the page (as a crafted form would), with the page's
+#: CSRF token; returns [status, body]
+POST_FROM_PAGE = """
+const [action, fields, done] = [arguments[0], arguments[1], arguments[arguments.length - 1]];
+const body = new URLSearchParams(fields);
+body.set('csrf', document.querySelector('meta[name=csrf-token]').content);
+fetch(action, {method: 'POST', body, redirect: 'manual'})
+  .then(async r => done([r.status, await r.text()])).catch(e => done([0, String(e)]));
+"""
+
+
+@pytest.fixture
+def console(env, tmp_path, monkeypatch):
+    """A live service with keys, networks and finished self-calibrations; yields
+    (base URL, keys)."""
+    monkeypatch.setenv("LVMCAL_REPORTS_PDF", "0")  # the console shows the HTML
+    keys = {}
+    with unit_of_work() as db:
+        for name, site, roles in (("Sam", "plant-a", ["submitter"]),
+                                  ("Rita", "plant-a", ["reviewer"]),
+                                  ("Rob", "plant-a", ["submitter", "reviewer"]),
+                                  ("Bea", "plant-b", ["admin"])):
+            keys[name] = create_key(db, site=site, name=name, roles=roles, created_by="test")[1]
+    port = free_port()
+    proc = start_serve({**env, "LVMCAL_REPORTS_PDF": "0"}, tmp_path, port)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, timeout=30) as c:
+            _populate(c, keys)
+        yield base, keys
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def _h(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
+
+
+def _upload(c: httpx.Client, key: str, network: str, seed: int) -> str:
+    rng = np.random.default_rng(seed)
+    stations, home, targets = selfcal_truth(rng)
+    lengths = relative_lengths(stations, home, targets, 0.001, rng)
+    r = c.post("/v1/sessions", json=selfcal_upload(network, lengths, 0.001, nominal=stations),
+               headers=_h(key))
+    assert r.status_code == 202, r.text
+    return r.json()["job"]["id"]
+
+
+def _populate(c: httpx.Client, keys: dict[str, str]) -> None:
+    for key, body in ((keys["Sam"], {"id": "cell-a", "name": "Wing cell A",
+                                     "kind": "multilateration"}),
+                      (keys["Rita"], {"id": "cell-f", "name": "Fixture cell F",
+                                      "kind": "multilateration",
+                                      "tolerances": {"max_parameter_sigma": 1e-6}}),
+                      (keys["Bea"], {"id": "cell-b", "name": "Plant B cell",
+                                     "kind": "multilateration"})):
+        assert c.post("/v1/networks", json=body, headers=_h(key)).status_code == 201
+    # seeds whose sessions pass the default tolerances (seed 4 does not: its geometry
+    # gives a station sigma of 0.0505 mm against 0.05 mm)
+    jobs = [(keys["Sam"], _upload(c, keys["Sam"], "cell-a", 3)),
+            (keys["Sam"], _upload(c, keys["Sam"], "cell-a", 5)),
+            (keys["Rob"], _upload(c, keys["Rob"], "cell-a", 6)),
+            (keys["Sam"], _upload(c, keys["Sam"], "cell-f", 7)),
+            (keys["Bea"], _upload(c, keys["Bea"], "cell-b", 8))]
+    for key, job in jobs:  # in order: cell-a's versions are 1 (Sam), 2 (Sam), 3 (Rob)
+        def ready(key=key, job=job):
+            j = c.get(f"/v1/jobs/{job}", headers=_h(key)).json()
+            assert j["status"] != "failed", j
+            return j["status"] == "succeeded" and j["report"] == "ready" and j
+        wait_for(ready, 180, f"job {job} and its report")
+    verdicts = [c.get(f"/v1/networks/{n}/versions/{k}", headers=_h(keys["Rita"])).json()
+                ["qa_verdict"] for n, k in (("cell-a", 1), ("cell-a", 2), ("cell-f", 1))]
+    assert verdicts == ["pass", "pass", "fail"]
+    for n in (1, 2, 3):  # the version documents are rendered after the job's
+        wait_for(lambda n=n: c.get(f"/v1/networks/cell-a/versions/{n}",
+                                   headers=_h(keys["Rita"])).json()["report"] == "ready",
+                 120, f"report of cell-a v{n}")
+    wait_for(lambda: c.get("/v1/networks/cell-f/versions/1", headers=_h(keys["Rita"])
+                           ).json()["report"] == "ready", 120, "report of cell-f v1")
+
+
+# ------------------------------------------------------------------------------ helpers
+def _el(driver, css: str):
+    from selenium.webdriver.common.by import By
+
+    return driver.find_element(By.CSS_SELECTOR, css)
+
+
+def _els(driver, css: str):
+    from selenium.webdriver.common.by import By
+
+    return driver.find_elements(By.CSS_SELECTOR, css)
+
+
+def _sign_in(driver, base: str, key: str, path: str = "/console/") -> None:
+    driver.delete_all_cookies()
+    driver.get(base + path)
+    assert "/console/sign-in" in driver.current_url  # no session: the sign-in page
+    _el(driver, "#api-key").send_keys(key)
+    _click_and_wait(driver, "#sign-in")
+    assert _el(driver, "#actor-name").text, driver.page_source[:2000]
+
+
+def _click_and_wait(driver, css: str) -> None:
+    """Click ``css`` and wait until the browser has left the page (the next one loads)."""
+    from selenium.webdriver.support.expected_conditions import staleness_of
+    from selenium.webdriver.support.wait import WebDriverWait
+
+    page = _el(driver, "html")
+    _el(driver, css).click()
+    WebDriverWait(driver, 30).until(staleness_of(page))
+
+
+def _submit(driver, form: str, **fields: str) -> None:
+    for name, value in fields.items():
+        box = _el(driver, f"{form} [name={name}]")
+        box.clear()
+        box.send_keys(value)
+    _click_and_wait(driver, f"{form} button[type=submit]")
+
+
+def _post_from_page(driver, action: str, **fields: str) -> tuple[int, str]:
+    status, body = driver.execute_async_script(POST_FROM_PAGE, action, fields)
+    return status, body
+
+
+def _png_size(path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", path
+    return struct.unpack(">II", head[16:24])
+
+
+# -------------------------------------------------------------------------------- tests
+def test_console_end_to_end(browser, console, shots):
+    base, keys = console
+    d = browser
+    d.set_script_timeout(30)
+
+    # sign-in: a wrong key is refused on the page; the cookie is HttpOnly and Secure
+    d.delete_all_cookies()
+    d.get(base + "/console/networks/cell-a")
+    assert "/console/sign-in" in d.current_url
+    shots(d, "sign-in")
+    _el(d, "#api-key").send_keys("lvmcal_0123456789abcdef_" + "x" * 43)
+    _click_and_wait(d, "#sign-in")
+    assert "unknown API key" in _el(d, "#sign-in-error").text
+
+    # Sam, a submitter: networks of plant-a only, with active version and last verdict
+    _sign_in(d, base, keys["Sam"])
+    cookie = d.get_cookie("lvmcal_console")
+    assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
+    assert d.execute_script("return document.cookie").find("lvmcal_console") == -1
+    rows = {r.get_attribute("data-network"): r for r in _els(d, "#networks tbody tr")}
+    assert set(rows) == {"cell-a", "cell-f"}
+    assert "FAIL" in rows["cell-f"].find_element("css selector", ".last-verdict").text
+    assert "PASS" in rows["cell-a"].find_element("css selector", ".last-verdict").text
+    assert "none active" in rows["cell-a"].text
+    shots(d, "networks")
+
+    # a submitter reads the report but may not review: no form, and the service says 403
+    d.get(base + "/console/networks/cell-a/versions/1")
+    assert "reviewer" in _el(d, "#review-refused").text
+    assert not _els(d, "#approve-form")
+    status, body = _post_from_page(d, "/console/networks/cell-a/versions/1/approve",
+                                   meaning="looks fine to me",
+                                   state=_el(d, "#state-hash").text)
+    assert status == 403 and "may not do this" in body and "missing_role" in body
+    d.switch_to.frame(_el(d, "iframe#report"))
+    report_text = _el(d, "body").text
+    d.switch_to.default_content()
+    assert "PASS" in report_text and "cell-a" in report_text
+    shots(d, "version-submitter")
+
+    # Rita, a reviewer: approve v1 (meaning), activate it; then v2 supersedes it
+    _sign_in(d, base, keys["Rita"], "/console/networks/cell-a/versions/1")
+    assert "/versions/1" in d.current_url  # back where the sign-in was asked for
+    _submit(d, "#approve-form", meaning="reviewed residuals and uncertainties; "
+                                        "approved for production use")
+    assert "approved" in _el(d, "#done").text
+    assert "Rita" in _el(d, "#approval").text or "rita" in _el(d, "#approval").text
+    _submit(d, "#activate-form", reason="first calibration of the cell")
+    assert "active" in _el(d, "#done").text
+    d.get(base + "/console/networks/cell-a/versions/2")
+    _submit(d, "#approve-form", meaning="reviewed residuals and uncertainties; approved")
+    _submit(d, "#activate-form", reason="shift recalibration")
+    assert "activated" in _el(d, "#done").text
+    shots(d, "version")
+
+    # a stale form (the version moved on since the page was read) is refused with 412
+    d.get(base + "/console/networks/cell-a/versions/3")
+    stale = _el(d, "#state-hash").text
+    status, _ = _post_from_page(d, "/console/networks/cell-a/versions/3/reject",
+                                reason="wrong target set", state="0" * 64)
+    assert status == 412
+    assert _el(d, "#state-hash").text == stale
+
+    # the history: timeline with status, verdict, approver and meaning; drift plot
+    d.get(base + "/console/networks/cell-a")
+    timeline = {li.get_attribute("data-version"): li for li in _els(d, "#timeline li")}
+    assert timeline["1"].get_attribute("data-status") == "superseded"
+    assert timeline["2"].get_attribute("data-status") == "active"
+    assert "approved for production use" in timeline["1"].text
+    assert "PASS" in timeline["2"].text
+    assert _els(d, "#drift-plot svg")
+    drift_rows = _els(d, "#drift-table tbody tr")
+    assert len(drift_rows) >= 2 * 3  # v1->v2 and v2->v3, three estimated stations each
+    assert "max_parameter_sigma" in _el(d, "#tolerances").text
+    assert "mm" in _el(d, "#tolerances").text
+    shots(d, "network")
+
+    # diff of v2 against v1
+    d.get(base + "/console/networks/cell-a/versions/2?compare=1")
+    assert "From v1 to v2" in _el(d, "#diff-summary").text
+    assert len(_els(d, "#diff-stations tbody tr")) >= 3
+    shots(d, "diff")
+
+    # a FAIL needs a written override to be approved
+    d.get(base + "/console/networks/cell-f/versions/1")
+    assert "FAIL" in _el(d, "#override-needed").text
+    _submit(d, "#approve-form", meaning="reviewed residuals and uncertainties",
+            override="station sigmas 1 um are within the fixture's real need of 5 um")
+    assert "approved" in _el(d, "#done").text
+    assert "fixture's real need" in _el(d, ".override").text
+    shots(d, "override")
+
+    # jobs, filterable; times with their offset, durations in s
+    d.get(base + "/console/jobs")
+    assert len(_els(d, "#jobs tbody tr")) == 4  # plant-a's four, not plant-b's
+    _el(d, "#f-network").send_keys("cell-f")
+    _click_and_wait(d, "#filter-jobs")
+    rows = _els(d, "#jobs tbody tr")
+    assert len(rows) == 1 and "cell-f" in rows[0].text and "+00:00" in rows[0].text
+    d.get(base + "/console/jobs?status=succeeded")
+    shots(d, "jobs")
+
+    # the audit chain: verify, then events by actor and by object
+    d.get(base + "/console/audit")
+    _click_and_wait(d, "#verify")
+    result = _el(d, "#verification")
+    assert result.get_attribute("data-valid") == "true", result.text
+    assert "Valid" in result.text
+    shots(d, "audit")
+    _el(d, "#f-actor").send_keys("rita")
+    _click_and_wait(d, "#filter-events")
+    actors = {r.get_attribute("data-actor") for r in _els(d, "#events tbody tr")}
+    assert actors == {"rita"}
+    assert len(_els(d, "#events tbody tr")) >= 6  # 3 approvals, 2 activations, network ...
+
+    # Rob created version 3: his own approval is not offered, and refused by the service
+    _sign_in(d, base, keys["Rob"], "/console/networks/cell-a/versions/3")
+    assert "four-eyes" in _el(d, "#own-version").text
+    status, body = _post_from_page(d, "/console/networks/cell-a/versions/3/approve",
+                                   meaning="my own work, approved",
+                                   state=_el(d, "#state-hash").text)
+    assert status == 403 and "self_approval" in body
+    shots(d, "own-version")
+
+    # site B: sees its own network only; site A's answer 404, its jobs and events are absent
+    _sign_in(d, base, keys["Bea"])
+    rows = [r.get_attribute("data-network") for r in _els(d, "#networks tbody tr")]
+    assert rows == ["cell-b"]
+    for path in ("/console/networks/cell-a", "/console/networks/cell-a/versions/1",
+                 "/console/networks/cell-a/versions/1/report.html"):
+        d.get(base + path)
+        assert "404" in d.title and "not found" in _el(d, "#error-detail").text, path
+    d.get(base + "/console/jobs")
+    assert {r.find_element("css selector", "td").text for r in _els(d, "#jobs tbody tr")} \
+        == {"cell-b"}
+    d.get(base + "/console/audit?network_id=cell-a")
+    assert _els(d, "#no-events")
+    d.get(base + "/console/audit")
+    assert all("cell-a" not in r.text and "cell-f" not in r.text
+               for r in _els(d, "#events tbody tr"))
+    shots(d, "site-b")
+
+    # signing out ends the session on the server: the old cookie no longer opens a page
+    old = d.get_cookie("lvmcal_console")["value"]
+    _click_and_wait(d, "#sign-out")
+    assert "signed out" in d.page_source
+    r = httpx.get(base + "/console/networks", cookies={"lvmcal_console": old},
+                  follow_redirects=False)
+    assert r.status_code == 303 and "/console/sign-in" in r.headers["location"]
+
+    for name in ("sign-in", "networks", "version-submitter", "version", "network", "diff",
+                 "override", "jobs", "audit", "own-version", "site-b"):
+        w, h = _png_size(shots.dir / f"{name}.png")
+        assert w >= 1000 and h >= 300, (name, w, h)

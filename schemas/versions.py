@@ -153,6 +153,13 @@ class ParameterChange(BaseModel):
     u_change: float | None = Field(description="sqrt(var_from + var_to).")
     z: float | None = Field(description="change / u_change; null for datum-fixed components.")
     fixed: bool
+    dof_variance: float | None = Field(
+        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
+        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
+        "dof_variance) (Student t for one component), chi-square when null.")
+    critical_value: float | None = Field(
+        None, description="|z| above which the change is significant: Student t at "
+        "dof_variance and alpha_per_parameter (normal when dof_variance is null).")
     significant: bool
 
 
@@ -164,6 +171,10 @@ class StationChange(BaseModel):
     u_change: list[float | None]
     mahalanobis: float = Field(description="d^T (C_from + C_to)^-1 d over estimated components.")
     dof: int
+    dof_variance: float | None = Field(
+        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
+        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
+        "dof_variance) (Student t for one component), chi-square when null.")
     p_value: float | None
     critical_value: float | None
     significant: bool
@@ -174,6 +185,10 @@ class StationChange(BaseModel):
 class GlobalTest(BaseModel):
     statistic: float
     dof: int
+    dof_variance: float | None = Field(
+        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
+        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
+        "dof_variance) (Student t for one component), chi-square when null.")
     critical_value: float
     p_value: float
     alpha: float
@@ -188,7 +203,8 @@ class DiffOut(BaseModel):
     correction: Literal["bonferroni", "none"]
     alpha_per_station: float
     alpha_per_parameter: float
-    z_critical: float
+    z_critical: float = Field(description="Normal critical |z| at alpha_per_parameter (infinite "
+                              "dof); each parameter's own, at its dof, is its critical_value.")
     stations_tested: int
     flagged_stations: list[str]
     drift_detected: bool
@@ -210,6 +226,10 @@ class DriftPoint(BaseModel):
     u_distance: float | None
     mahalanobis: float
     dof: int
+    dof_variance: float | None = Field(
+        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
+        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
+        "dof_variance) (Student t for one component), chi-square when null.")
     p_value: float | None
     significant: bool
 

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import secrets
 from datetime import timedelta
 
 from fastapi import Request, Response
-from sqlalchemy import update
+from sqlalchemy import delete, update
 from sqlalchemy.orm import Session
 
 from service.db.models import ApiKey, ConsoleSession, utcnow
@@ -37,6 +38,9 @@ SIGNIN_COOKIE = "lvmcal_console_signin"
 COOKIE_PATH = "/console"
 #: last_seen_at is written at most this often (a page view is otherwise read-only)
 _TOUCH_EVERY = timedelta(seconds=60)
+#: sessions past their lifetime are deleted at the next sign-in after this much longer
+_KEEP_ENDED = timedelta(days=7)
+log = logging.getLogger(__name__)
 
 
 class SignInRequired(Exception):
@@ -65,10 +69,12 @@ def sign_in(db: Session, key: str) -> tuple[str, Actor]:
     expires = now + timedelta(hours=get_settings().console_session_hours)
     if row.expires_at is not None:
         expires = min(expires, row.expires_at)
+    db.execute(delete(ConsoleSession).where(ConsoleSession.expires_at < now - _KEEP_ENDED))
     token = secrets.token_urlsafe(32)
     db.add(ConsoleSession(id=_digest(token), key_id=row.id, created_at=now, last_seen_at=now,
                           expires_at=expires))
     db.flush()
+    log.info("console sign-in: %s (site %s, key %s)", actor.name, actor.site, actor.key_id)
     return token, actor
 
 

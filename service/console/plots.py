@@ -28,7 +28,7 @@ def drift_svg(drift: dict[str, Any]) -> str | None:
         return None
     labels = [f"v{p['from']}→v{p['to']}" for p in drift["pairs"]]
     index = {(p["from"], p["to"]): i for i, p in enumerate(drift["pairs"])}
-    fig = Figure(figsize=(WIDTH, 3.4))
+    fig = Figure(figsize=(WIDTH, 3.4), layout="constrained")
     ax = fig.add_subplot()
     width = 0.7 / max(len(stations), 1)
     for k, st in enumerate(stations):
@@ -46,7 +46,9 @@ def drift_svg(drift: dict[str, Any]) -> str | None:
                     markeredgecolor="black")
     ax.set_xticks(range(len(labels)), labels, rotation=30 if len(labels) > 6 else 0)
     ax.set_ylabel("|Δ position| (µm), bars 95 %")
-    ax.set_xlabel("consecutive versions (large filled marker: drift significant)")
+    ax.set_xlabel("consecutive versions")
     ax.set_ylim(bottom=0)
-    ax.legend(ncol=min(len(stations), 6), loc="upper left", fontsize=7)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    fig.legend(title="station", loc="outside right upper", fontsize=7, title_fontsize=7,
+               frameon=False)
     return to_svg(fig, "console-drift", "Drift per station between consecutive versions")

@@ -9,6 +9,14 @@ Mahalanobis distance ``T = d^T (C_a + C_b)^-1 d`` follows chi^2(k), k = number o
 components that are estimated (datum-fixed coordinates have zero variance and are left out).
 A station is flagged when ``T > chi^2_{1-alpha'}(k)``.
 
+Estimated variance factors: a version's covariance is usually s0^2-scaled, s0^2 estimated
+with the adjustment's dof f (few, for a small network: 11 for the paper's layout), so
+``C_a + C_b`` is itself an estimate. The tests then use ``T / k ~ F(k, nu)`` (and Student t
+with nu for the z-scores), nu the multivariate Welch-Satterthwaite dof of ``C_a + C_b``
+from the two versions' f (:func:`metrology.adjustment.coverage.effective_dof`; inf for an
+a-priori covariance, which gives the chi^2 test above). With chi^2 and two versions of
+f = 11 an unchanged network is flagged about twice as often as alpha says.
+
 Family-wise choice: with ``correction="bonferroni"`` (default) ``alpha' = alpha / m`` over the
 m stations tested, so the probability of flagging any station of an unchanged network is at
 most alpha; ``correction="none"`` tests each station at alpha. The per-parameter z-scores
@@ -30,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy import stats
 
+from metrology.adjustment.coverage import effective_dof, welch_satterthwaite
 from service.usecases.errors import Unprocessable
 
 Correction = Literal["bonferroni", "none"]
@@ -61,6 +70,8 @@ class Extracted:
     blocks: dict[str, Block]
     covariance: np.ndarray
     datum: dict[str, Any] = field(default_factory=dict)
+    #: dof of the covariance's variance factor (inf: a-priori covariance, not estimated)
+    dof: float = math.inf
 
 
 def _col_map(names: list[str]) -> dict[str, int]:
@@ -121,7 +132,7 @@ def _generic(params: dict, names: list[str], cov: np.ndarray) -> dict[str, Block
 
 
 def extract(kind: str, parameters: dict, parameter_names: list[str], covariance: np.ndarray,
-            datum: dict | None = None) -> Extracted:
+            datum: dict | None = None, dof: float = math.inf) -> Extracted:
     """Station blocks of a version (by its parameter layout, else by parameter names)."""
     cov = np.asarray(covariance, float)
     if cov.shape != (len(parameter_names),) * 2:
@@ -134,7 +145,7 @@ def extract(kind: str, parameters: dict, parameter_names: list[str], covariance:
         blocks = _wmps(parameters, parameter_names, cov)
     else:
         blocks = _generic(parameters, parameter_names, cov)
-    return Extracted(kind, blocks, cov, dict(datum or {}))
+    return Extracted(kind, blocks, cov, dict(datum or {}), dof)
 
 
 def _log_so3(R: np.ndarray) -> np.ndarray:
@@ -184,6 +195,25 @@ def _mahalanobis(d: np.ndarray, C: np.ndarray) -> tuple[float, int]:
     return float(np.sum(y**2 / w[keep])), int(keep.sum())
 
 
+def _nu(C: np.ndarray, Ca: np.ndarray, Cb: np.ndarray, fa: float, fb: float) -> float:
+    """Welch-Satterthwaite dof of C = Ca + Cb over its estimated components (inf when
+    neither part is estimated)."""
+    free = np.diag(C) > _TINY
+    if not free.any():
+        return math.inf
+    ix = np.ix_(free, free)
+    return float(effective_dof(C[ix], [(Ca[ix], fa), (Cb[ix], fb)]))
+
+
+def _crit_t2(alpha: float, k: int, nu: float) -> float:
+    """Critical value of T = d^T C^-1 d at level alpha: chi^2 (nu inf) or k F(k, nu)."""
+    return float(stats.chi2.isf(alpha, k) if math.isinf(nu) else k * stats.f.isf(alpha, k, nu))
+
+
+def _p_t2(t2: float, k: int, nu: float) -> float:
+    return float(stats.chi2.sf(t2, k) if math.isinf(nu) else stats.f.sf(t2 / k, k, nu))
+
+
 def _f(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -204,6 +234,7 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
                    if _var(a.blocks[k], a, j) + _var(b.blocks[k], b, j) > _TINY)
     alpha_param = alpha / max(n_params, 1) if correction == "bonferroni" else alpha
     z_crit = float(stats.norm.isf(alpha_param / 2.0))
+    fa, fb = a.dof, b.dof
     notes: list[str] = []
 
     parameters, stations = [], []
@@ -214,17 +245,21 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
             notes.append(f"{key}: components differ between the versions; not compared")
             continue
         d = _delta(ba, bb)
-        C = _sub(a.covariance, ba.columns) + _sub(b.covariance, bb.columns)
+        Ca, Cb = _sub(a.covariance, ba.columns), _sub(b.covariance, bb.columns)
+        C = Ca + Cb
         u = np.sqrt(np.clip(np.diag(C), 0.0, None))
         for j, comp in enumerate(ba.components):
             z = d[j] / u[j] if u[j] > 0 else None
+            nu_j = welch_satterthwaite([Ca[j, j], Cb[j, j]], [fa, fb]) if u[j] > 0 \
+                else math.inf
+            crit_j = z_crit if math.isinf(nu_j) else float(stats.t.isf(alpha_param / 2, nu_j))
             parameters.append({
                 "station": key, "component": comp, "name": ba.names[j] or bb.names[j],
                 "value_from": _f(ba.values[j]), "value_to": _f(bb.values[j]),
                 "change": _f(d[j]), "u_from": math.sqrt(max(_var(ba, a, j), 0.0)),
                 "u_to": math.sqrt(max(_var(bb, b, j), 0.0)), "u_change": _f(u[j]), "z": _f(z),
-                "fixed": u[j] == 0.0,
-                "significant": bool(z is not None and key in tested and abs(z) > z_crit),
+                "fixed": u[j] == 0.0, "dof_variance": _f(nu_j), "critical_value": crit_j,
+                "significant": bool(z is not None and key in tested and abs(z) > crit_j),
             })
         fixed_moved = [ba.components[j] for j in range(len(d))
                        if u[j] == 0.0 and abs(d[j]) > datum_tol]
@@ -232,12 +267,14 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
             notes.append(f"{key}: datum-fixed components {fixed_moved} differ between the "
                          "versions; the datums are not the same")
         t2, k = _mahalanobis(d, C)
-        crit = float(stats.chi2.isf(alpha_station, k)) if k else None
-        p = float(stats.chi2.sf(t2, k)) if k else None
+        nu = _nu(C, Ca, Cb, fa, fb)
+        crit = _crit_t2(alpha_station, k, nu) if k else None
+        p = _p_t2(t2, k, nu) if k else None
         entry: dict[str, Any] = {
             "station": key, "tested": key in tested, "components": ba.components,
             "change": [_f(x) for x in d], "u_change": [_f(x) for x in u],
-            "mahalanobis": t2, "dof": k, "p_value": p, "critical_value": crit,
+            "mahalanobis": t2, "dof": k, "dof_variance": _f(nu), "p_value": p,
+            "critical_value": crit,
             "significant": bool(key in tested and k and t2 > crit),
         }
         if ba.components[-3:] in (["x", "y", "z"], ["T_x", "T_y", "T_z"]):
@@ -251,13 +288,15 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
     global_test = None
     if joint_d:
         dj = np.concatenate(joint_d)
-        Cj = _sub(a.covariance, joint_cols_a) + _sub(b.covariance, joint_cols_b)
+        Cja, Cjb = _sub(a.covariance, joint_cols_a), _sub(b.covariance, joint_cols_b)
+        Cj = Cja + Cjb
         t2, k = _mahalanobis(dj, Cj)
         if k:
-            crit = float(stats.chi2.isf(alpha, k))
-            global_test = {"statistic": t2, "dof": k, "critical_value": crit,
-                           "p_value": float(stats.chi2.sf(t2, k)), "alpha": alpha,
-                           "significant": t2 > crit}
+            nu = _nu(Cj, Cja, Cjb, fa, fb)
+            crit = _crit_t2(alpha, k, nu)
+            global_test = {"statistic": t2, "dof": k, "dof_variance": _f(nu),
+                           "critical_value": crit, "p_value": _p_t2(t2, k, nu),
+                           "alpha": alpha, "significant": t2 > crit}
     if only_a or only_b:
         notes.append(f"stations only in the first version: {only_a}; only in the second: "
                      f"{only_b}")

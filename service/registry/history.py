@@ -2,20 +2,32 @@
 
 from __future__ import annotations
 
+import math
 from itertools import pairwise
 from typing import Any
 
 from sqlalchemy.orm import Session
 
+from metrology.adjustment.coverage import coverage_dof
 from service.db.models import CalibrationVersion
 from service.registry.diff import Correction, Extracted, compare, extract
 from service.registry.versions import get_version, load_covariance, versions_with_covariance
 from service.usecases.errors import Unprocessable
 
 
+def covariance_dof(v: CalibrationVersion) -> float:
+    """dof of the variance factor the version's covariance was scaled by (inf when the
+    covariance is a-priori: not scaled, or no dof)."""
+    meta = (v.parameters or {}).get("meta") or {}
+    if not meta.get("covariance_scaled_by_variance_factor", True):
+        return math.inf
+    return coverage_dof(v.variance_factor, v.dof)
+
+
 def extracted(v: CalibrationVersion) -> Extracted:
     """A version as station blocks (its covariance must be loaded)."""
-    return extract(v.kind, v.parameters, v.parameter_names, load_covariance(v), v.datum)
+    return extract(v.kind, v.parameters, v.parameter_names, load_covariance(v), v.datum,
+                   covariance_dof(v))
 
 
 def version_ref(v: CalibrationVersion) -> dict[str, Any]:
@@ -78,7 +90,8 @@ def drift_timeline(db: Session, network_id: str, *, statuses: list[str] | None =
                 "number": v.number, "status": v.status, "created_at": v.created_at,
                 "change": s["change"], "u_change": s["u_change"],
                 "distance": s.get("distance"), "u_distance": s.get("u_distance"),
-                "mahalanobis": s["mahalanobis"], "dof": s["dof"], "p_value": s["p_value"],
+                "mahalanobis": s["mahalanobis"], "dof": s["dof"],
+                "dof_variance": s["dof_variance"], "p_value": s["p_value"],
                 "significant": s["significant"],
             })
     out["stations"] = [{"station": k, "points": pts,
@@ -111,7 +124,8 @@ def consecutive_drift(db: Session, network_id: str, *, last: int = 20, alpha: fl
                 "from": a.number, "to": b.number, "change": s["change"],
                 "u_change": s["u_change"], "components": s["components"],
                 "distance": s.get("distance"), "u_distance": s.get("u_distance"),
-                "mahalanobis": s["mahalanobis"], "dof": s["dof"], "p_value": s["p_value"],
+                "mahalanobis": s["mahalanobis"], "dof": s["dof"],
+                "dof_variance": s["dof_variance"], "p_value": s["p_value"],
                 "significant": s["significant"]})
         prev = cur
     out["stations"] = [{"station": k, "steps": steps,

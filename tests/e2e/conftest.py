@@ -9,6 +9,7 @@ are made with ``LVMCAL_CONSOLE_SCREENSHOTS=docs/console``), else to the test's t
 from __future__ import annotations
 
 import base64
+import io
 import os
 import shutil
 from pathlib import Path
@@ -67,7 +68,10 @@ def shots(tmp_path):
         data = driver.execute_cdp_cmd("Page.captureScreenshot", {
             "format": "png", "captureBeyondViewport": True, "clip": clip})["data"]
         path = out / f"{name}.png"
-        path.write_bytes(base64.b64decode(data))
+        from PIL import Image  # a 256-colour palette keeps the committed PNGs small
+
+        Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB").quantize(256).save(
+            path, optimize=True)
         return path
 
     shot.dir = out

@@ -183,7 +183,6 @@ def test_console_end_to_end(browser, console, shots):
     assert "FAIL" in rows["cell-f"].find_element("css selector", ".last-verdict").text
     assert "PASS" in rows["cell-a"].find_element("css selector", ".last-verdict").text
     assert "none active" in rows["cell-a"].text
-    shots(d, "networks")
 
     # a submitter reads the report but may not review: no form, and the service says 403
     d.get(base + "/console/networks/cell-a/versions/1")
@@ -222,6 +221,11 @@ def test_console_end_to_end(browser, console, shots):
     assert status == 412
     assert _el(d, "#state-hash").text == stale
 
+    # the networks now show their active versions
+    d.get(base + "/console/networks")
+    assert "v2" in _el(d, "#networks tr[data-network=cell-a]").text
+    shots(d, "networks")
+
     # the history: timeline with status, verdict, approver and meaning; drift plot
     d.get(base + "/console/networks/cell-a")
     timeline = {li.get_attribute("data-version"): li for li in _els(d, "#timeline li")}
@@ -246,9 +250,9 @@ def test_console_end_to_end(browser, console, shots):
     d.get(base + "/console/networks/cell-f/versions/1")
     assert "FAIL" in _el(d, "#override-needed").text
     _submit(d, "#approve-form", meaning="reviewed residuals and uncertainties",
-            override="station sigmas 1 um are within the fixture's real need of 5 um")
+            override="the 1 nm sigma tolerance is a typing error; 45 um meets the fixture's 0.1 mm")
     assert "approved" in _el(d, "#done").text
-    assert "fixture's real need" in _el(d, ".override").text
+    assert "typing error" in _el(d, ".override").text
     shots(d, "override")
 
     # jobs, filterable; times with their offset, durations in s

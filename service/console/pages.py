@@ -250,7 +250,7 @@ def _version_context(db: Session, who: Viewer, network_id: str, number: int,
 
 
 @router.get("/networks/{network_id}/versions/{number}")
-def version(request: Request, network_id: str, number: int = version_routes.VersionNumber,
+def version(request: Request, network_id: str, number: version_routes.VersionNumber,
             compare: int | None = Query(None, ge=1, le=2**31 - 1),
             done: str | None = Query(None, pattern="^(approve|reject|activate|retire)$"),
             who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> HTMLResponse:
@@ -261,33 +261,37 @@ def version(request: Request, network_id: str, number: int = version_routes.Vers
 
 
 @router.post("/networks/{network_id}/versions/{number}/{action}")
-async def transition(request: Request, network_id: str, action: str,
-                     number: int = version_routes.VersionNumber,
-                     who: Viewer = Depends(viewer),
-                     db: Session = Depends(db_session)) -> Response:
-    form = {k: v for k, v in (await request.form()).items() if isinstance(v, str)}
-    auth.check_csrf(request, form.get("csrf"), who.csrf)
+def transition(request: Request, network_id: str, action: str,
+               number: version_routes.VersionNumber,
+               csrf: str = Form("", max_length=200), state: str = Form("", max_length=100),
+               meaning: str = Form("", max_length=4000), reason: str = Form("", max_length=4000),
+               override: str = Form("", max_length=4000),
+               who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> Response:
+    """Approve / reject / activate / retire from the version page's forms, through
+    :mod:`service.registry.lifecycle` with the API's bodies (same validation), If-Match =
+    the state hash the page showed."""
+    form = {"meaning": meaning, "reason": reason, "override": override}
+    auth.check_csrf(request, csrf, who.csrf)
     visible_network(db, network_id, who.actor.site)
     if action not in ACTIONS:
         return error_page(request, 404, "Not found", f"no action {action!r}", "not_found")
-    override = (form.get("override") or "").strip() or None
-    ov = {"override": {"reason": override}} if override else {}
+    ov = {"override": {"reason": override.strip()}} if override.strip() else {}
     try:
         who.actor.require_permission("review")
         if action == "approve":
-            body = ApproveBody.model_validate({"meaning": form.get("meaning", ""), **ov})
-            res = lifecycle.approve(db, network_id, number, who.actor, body.meaning,
-                                    override=body.override.reason if body.override else None,
-                                    if_match=form.get("state"))
+            body = ApproveBody.model_validate({"meaning": meaning, **ov})
+            lifecycle.approve(db, network_id, number, who.actor, body.meaning,
+                              override=body.override.reason if body.override else None,
+                              if_match=state)
         elif action == "activate":
-            body = ActivateBody.model_validate({"reason": form.get("reason") or None, **ov})
-            res = lifecycle.activate(db, network_id, number, who.actor, body.reason,
-                                     override=body.override.reason if body.override else None,
-                                     if_match=form.get("state"))
+            body = ActivateBody.model_validate({"reason": reason.strip() or None, **ov})
+            lifecycle.activate(db, network_id, number, who.actor, body.reason,
+                               override=body.override.reason if body.override else None,
+                               if_match=state)
         else:
-            body = ReasonBody.model_validate({"reason": form.get("reason", "")})
-            res = getattr(lifecycle, action)(db, network_id, number, who.actor, body.reason,
-                                             if_match=form.get("state"))
+            body = ReasonBody.model_validate({"reason": reason})
+            getattr(lifecycle, action)(db, network_id, number, who.actor, body.reason,
+                                       if_match=state)
     except (UseCaseError, ValidationError) as exc:
         db.rollback()
         if isinstance(exc, ValidationError):
@@ -302,15 +306,14 @@ async def transition(request: Request, network_id: str, action: str,
         ctx["form"] = {**form, "action": action}
         return page(request, "version.html", ctx, status, who=who)
     db.commit()
-    request_report_refresh()
-    del res
+    request_report_refresh()  # the version's stored report shows its new state soon
     return RedirectResponse(f"/console/networks/{network_id}/versions/{number}?done={action}",
                             303)
 
 
 @router.get("/networks/{network_id}/versions/{number}/report.html")
 def version_report(request: Request, network_id: str,
-                   number: int = version_routes.VersionNumber, who: Viewer = Depends(viewer),
+                   number: version_routes.VersionNumber, who: Viewer = Depends(viewer),
                    db: Session = Depends(db_session)) -> Response:
     """The version's HTML report: the bytes the API serves at .../report.html."""
     who.actor.require_permission("read")
@@ -321,7 +324,7 @@ def version_report(request: Request, network_id: str,
 
 @router.get("/networks/{network_id}/versions/{number}/record.json")
 def version_record(request: Request, network_id: str,
-                   number: int = version_routes.VersionNumber, who: Viewer = Depends(viewer),
+                   number: version_routes.VersionNumber, who: Viewer = Depends(viewer),
                    db: Session = Depends(db_session)) -> Response:
     """The calibration record to file, as the API's .../record.json."""
     who.actor.require_permission("read")
@@ -415,3 +418,10 @@ def audit_verify(request: Request, csrf: str = Form("", max_length=200),
     ctx = _audit_context(request, db, who, empty, None)
     ctx["verification"] = result
     return page(request, "audit.html", ctx, who=who)
+
+
+@router.get("/{rest:path}")
+def unknown(request: Request, rest: str) -> HTMLResponse:
+    """Any other console path: a 404 page (not the API's JSON problem)."""
+    return error_page(request, 404, "Not found", f"the console has no page /console/{rest}",
+                      "not_found")

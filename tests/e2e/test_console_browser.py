@@ -161,8 +161,16 @@ def _png_size(path) -> tuple[int, int]:
 # -------------------------------------------------------------------------------- tests
 def test_console_end_to_end(browser, console, shots):
     base, keys = console
-    d = browser
-    d.set_script_timeout(30)
+    browser.set_script_timeout(30)
+    try:
+        _walk_through(browser, base, keys, shots)
+    except Exception as exc:  # say where the browser was
+        shots(browser, "failure")
+        raise AssertionError(f"{exc!r}\nat {browser.current_url}\n"
+                             f"{browser.page_source[:4000]}") from exc
+
+
+def _walk_through(d, base: str, keys: dict[str, str], shots) -> None:
 
     # sign-in: a wrong key is refused on the page; the cookie is HttpOnly and Secure
     d.delete_all_cookies()

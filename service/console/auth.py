@@ -130,6 +130,18 @@ def set_signin_cookie(response: Response, token: str) -> None:
                         max_age=600)
 
 
+def cookie_would_be_dropped(request: Request) -> bool:
+    """True when the page came over plain HTTP from a host that is not loopback while the
+    session cookie is Secure: the browser would not keep it (sign-in would loop)."""
+    if not get_settings().console_secure_cookies:
+        return False
+    if request.url.scheme == "https" or \
+            request.headers.get("x-forwarded-proto", "").lower() == "https":
+        return False
+    host = (request.url.hostname or "").lower().strip("[]")
+    return host not in ("localhost", "127.0.0.1", "::1") and not host.endswith(".localhost")
+
+
 def _same_origin(request: Request) -> bool:
     """False when the browser says the request comes from another site."""
     if request.headers.get("sec-fetch-site", "same-origin") not in ("same-origin", "none"):

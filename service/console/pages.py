@@ -161,6 +161,7 @@ def sign_in_form(request: Request, next: str | None = Query(None, max_length=500
                  db: Session = Depends(db_session)) -> HTMLResponse:
     token = auth.signin_token()
     resp = page(request, "sign_in.html", {"next": _safe_next(next),
+                                          "insecure": auth.cookie_would_be_dropped(request),
                                           "open_mode": not keys_exist(db),
                                           "notice": SIGNIN_REASONS.get(why or ""),
                                           "error": None, "signin_csrf": token})
@@ -178,6 +179,7 @@ def sign_in(request: Request, api_key: str = Form("", max_length=300),
     except Unauthorized as exc:
         db.rollback()
         resp = page(request, "sign_in.html", {"next": _safe_next(next), "open_mode": False,
+                                              "insecure": auth.cookie_would_be_dropped(request),
                                               "notice": None, "error": exc.detail,
                                               "signin_csrf": csrf}, 401)
         return resp

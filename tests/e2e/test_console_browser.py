@@ -181,8 +181,24 @@ def _walk_through(d, base: str, keys: dict[str, str], shots) -> None:
     _click_and_wait(d, "#sign-in")
     assert "unknown API key" in _el(d, "#sign-in-error").text
 
-    # Sam, a submitter: networks of plant-a only, with active version and last verdict
-    _sign_in(d, base, keys["Sam"])
+    # Sam, a submitter, by keyboard alone: the key field has the focus, Enter signs in;
+    # the first Tab stop is the skip link, which moves the focus to the content
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.expected_conditions import staleness_of
+    from selenium.webdriver.support.wait import WebDriverWait
+
+    d.delete_all_cookies()
+    d.get(base + "/console/")
+    assert d.switch_to.active_element.get_attribute("id") == "api-key"
+    form = _el(d, "html")
+    d.switch_to.active_element.send_keys(keys["Sam"], Keys.ENTER)
+    WebDriverWait(d, 30).until(staleness_of(form))
+    ActionChains(d).send_keys(Keys.TAB).perform()
+    assert d.switch_to.active_element.get_attribute("class") == "skip"
+    ActionChains(d).send_keys(Keys.ENTER).perform()
+    assert d.switch_to.active_element.get_attribute("id") == "main"
+    # networks of plant-a only, with active version and last verdict
     cookie = d.get_cookie("lvmcal_console")
     assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
     assert d.execute_script("return document.cookie").find("lvmcal_console") == -1
@@ -299,6 +315,7 @@ def _walk_through(d, base: str, keys: dict[str, str], shots) -> None:
     _sign_in(d, base, keys["Bea"])
     rows = [r.get_attribute("data-network") for r in _els(d, "#networks tbody tr")]
     assert rows == ["cell-b"]
+    shots(d, "site-b")
     for path in ("/console/networks/cell-a", "/console/networks/cell-a/versions/1",
                  "/console/networks/cell-a/versions/1/report.html"):
         d.get(base + path)
@@ -311,7 +328,6 @@ def _walk_through(d, base: str, keys: dict[str, str], shots) -> None:
     d.get(base + "/console/audit")
     assert all("cell-a" not in r.text and "cell-f" not in r.text
                for r in _els(d, "#events tbody tr"))
-    shots(d, "site-b")
 
     # signing out ends the session on the server: the old cookie no longer opens a page
     old = d.get_cookie("lvmcal_console")["value"]

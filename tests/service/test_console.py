@@ -391,3 +391,14 @@ def test_lists_page_with_the_apis_cursors(site):
     assert filtered.count('data-job="') == 1
     events = c.get("/console/audit?actor=rob").text
     assert set(re.findall(r'data-actor="([^"]+)"', events)) == {"rob"}
+
+
+def test_sign_in_warns_when_the_secure_cookie_would_be_dropped(site):
+    app, _ = site
+    for base, warned in (("http://plant-server.example", True), ("https://plant-server", False),
+                         ("http://127.0.0.1:8000", False), ("http://localhost", False)):
+        page = TestClient(app, base_url=base).get("/console/sign-in").text
+        assert ('id="insecure"' in page) is warned, base
+    behind_tls = TestClient(app, base_url="http://plant-server.example").get(
+        "/console/sign-in", headers={"X-Forwarded-Proto": "https"}).text
+    assert 'id="insecure"' not in behind_tls

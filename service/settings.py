@@ -44,6 +44,9 @@ class Settings(BaseSettings):
         "its API key's expiry).")
     console_idle_minutes: float = Field(
         60.0, gt=0, description="Web console: a session unused this long is signed out.")
+    console_origins: list[str] = Field(
+        default_factory=list, description="Web console: extra origins its forms may be posted "
+        "from (scheme://host[:port]), for a proxy that rewrites Host without X-Forwarded-Host.")
     console_secure_cookies: bool = Field(
         True, description="Web console: mark the session cookie Secure (sent over HTTPS only; "
         "browsers accept it from http://localhost and http://127.0.0.1 too). Only turn off "

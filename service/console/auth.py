@@ -3,9 +3,11 @@
 * **Sign in** with an API key (the same keys, roles and sites as the API,
   :func:`service.security.actor_for_key`). The server makes a random 256-bit token, stores
   only its SHA-256 (:class:`service.db.models.ConsoleSession`) and sends the token as the
-  cookie :data:`SESSION_COOKIE`: ``HttpOnly``, ``SameSite=Strict``, ``Path=/console`` and
-  ``Secure`` (setting ``console_secure_cookies``; browsers accept Secure cookies from
-  http://localhost and http://127.0.0.1 as well).
+  cookie :data:`SESSION_COOKIE`: ``HttpOnly``, ``SameSite=Lax`` (a link from a mail or a
+  ticket opens the page signed in; every change is a POST with the CSRF token, which Lax
+  never sends cross-site), ``Path=/console`` and ``Secure`` (setting
+  ``console_secure_cookies``; browsers accept Secure cookies from http://localhost and
+  http://127.0.0.1 as well).
 * **Every request** looks the session up again and re-checks its key, so revoking a key
   (or its expiry) ends its console sessions at once. A session also ends when signed out,
   after ``console_session_hours`` or after ``console_idle_minutes`` unused.
@@ -109,12 +111,12 @@ def session_actor(db: Session, token: str | None) -> Actor:
 
 def set_session_cookie(response: Response, token: str) -> None:
     response.set_cookie(SESSION_COOKIE, token, path=COOKIE_PATH, httponly=True,
-                        samesite="strict", secure=get_settings().console_secure_cookies,
+                        samesite="lax", secure=get_settings().console_secure_cookies,
                         max_age=int(get_settings().console_session_hours * 3600))
 
 
 def clear_session_cookie(response: Response) -> None:
-    response.delete_cookie(SESSION_COOKIE, path=COOKIE_PATH, httponly=True, samesite="strict",
+    response.delete_cookie(SESSION_COOKIE, path=COOKIE_PATH, httponly=True, samesite="lax",
                            secure=get_settings().console_secure_cookies)
 
 
@@ -143,14 +145,18 @@ def cookie_would_be_dropped(request: Request) -> bool:
 
 
 def _same_origin(request: Request) -> bool:
-    """False when the browser says the request comes from another site."""
+    """False when the browser says the request comes from another site: Sec-Fetch-Site,
+    or an Origin that is neither this host (Host, or X-Forwarded-Host behind a proxy) nor
+    one of the setting ``console_origins``."""
     if request.headers.get("sec-fetch-site", "same-origin") not in ("same-origin", "none"):
         return False
     origin = request.headers.get("origin")
     if origin is None:  # not sent by every browser on same-origin posts; the token decides
         return True
-    host = request.headers.get("host", "")
-    return origin in (f"http://{host}", f"https://{host}")
+    hosts = {request.headers.get("host", "")}
+    hosts |= {h.strip() for h in request.headers.get("x-forwarded-host", "").split(",")}
+    allowed = {f"{scheme}://{h}" for h in hosts if h for scheme in ("http", "https")}
+    return origin in allowed or origin in get_settings().console_origins
 
 
 def check_csrf(request: Request, submitted: str | None, expected: str | None) -> None:

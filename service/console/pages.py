@@ -51,6 +51,12 @@ HEADERS = {"Cache-Control": "no-store", "X-Frame-Options": "SAMEORIGIN",
            "style-src 'self' 'unsafe-inline'; img-src 'self' data:; frame-ancestors 'self'; "
            "form-action 'self'; base-uri 'none'",
            "Referrer-Policy": "same-origin", "X-Content-Type-Options": "nosniff"}
+#: sent with a report shown by the console: the report is a document, never a program
+#: (sandboxed, no script, nothing from elsewhere), also when opened alone
+DOCUMENT_HEADERS = {"Cache-Control": "no-store", "X-Frame-Options": "SAMEORIGIN",
+                    "Content-Security-Policy": "sandbox allow-popups; default-src 'none'; "
+                    "style-src 'unsafe-inline'; img-src data:; frame-ancestors 'self'",
+                    "X-Content-Type-Options": "nosniff"}
 #: units of the tolerances (schemas.networks.Tolerances)
 TOLERANCE_UNITS = {"max_parameter_sigma": "mm", "max_standardised_residual": "(|w|, 1)",
                    "max_pdop": "(1)", "mc_ratio_band": "(1)", "max_en": "(1)",
@@ -67,6 +73,15 @@ def _safe_next(target: str | None) -> str:
     if target and target.startswith("/console") and "//" not in target and "\\" not in target:
         return target
     return "/console/"
+
+
+def _return_to(request: Request) -> str:
+    """Where to go after signing in: this page with its query; for a form post (lost with
+    the session) the page it was posted from (the path without its action)."""
+    if request.method in ("GET", "HEAD"):
+        query = request.url.query
+        return request.url.path + (f"?{query}" if query else "")
+    return request.url.path.rsplit("/", 1)[0] or "/console/"
 
 
 def _signin_reason(message: str) -> str:
@@ -87,7 +102,7 @@ class ConsoleRoute(APIRoute):
             try:
                 return await handler(request)
             except auth.SignInRequired as exc:
-                query = {"next": request.url.path}
+                query = {"next": _return_to(request)}
                 if reason := _signin_reason(exc.reason):
                     query["why"] = reason
                 return RedirectResponse(f"/console/sign-in?{urlencode(query)}", 303)
@@ -240,7 +255,7 @@ def _version_context(db: Session, who: Viewer, network_id: str, number: int,
     v = registry.get_version(db, network_id, number)
     out = version_routes.version_out(v, version_routes.report_state_of(db, v))
     record = export.version_record(db, network_id, number)
-    numbers = [x.number for x in registry.list_versions(db, network_id, limit=500)]
+    numbers = registry.version_numbers(db, network_id)
     diff = None
     if compare is not None and compare != number:
         diff = history.diff_versions(db, network_id, compare, number)
@@ -337,8 +352,7 @@ def version_record(request: Request, network_id: str,
 def _document(request: Request, resp: Response, what: str) -> Response:
     """A report response as it is, or (409 pending, 404) a small page saying why not."""
     if resp.status_code == 200:
-        resp.headers["Cache-Control"] = "no-store"
-        resp.headers["X-Frame-Options"] = "SAMEORIGIN"
+        resp.headers.update(DOCUMENT_HEADERS)
         return resp
     import json
 

@@ -13,8 +13,8 @@ Estimated variance factors: a version's covariance is usually s0^2-scaled, s0^2 
 with the adjustment's dof f (few, for a small network: 11 for the paper's layout), so
 ``C_a + C_b`` is itself an estimate. The tests then use ``T / k ~ F(k, nu)`` (and Student t
 with nu for the z-scores), nu the multivariate Welch-Satterthwaite dof of ``C_a + C_b``
-from the two versions' f (:func:`metrology.adjustment.coverage.effective_dof`; inf for an
-a-priori covariance, which gives the chi^2 test above). With chi^2 and two versions of
+from the two versions' f, taken in the rank-k subspace the test uses (inf for an a-priori
+covariance, which gives the chi^2 test above). With chi^2 and two versions of
 f = 11 an unchanged network is flagged about twice as often as alpha says.
 
 Family-wise choice: with ``correction="bonferroni"`` (default) ``alpha' = alpha / m`` over the
@@ -38,7 +38,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy import stats
 
-from metrology.adjustment.coverage import effective_dof, welch_satterthwaite
+from metrology.adjustment.coverage import welch_satterthwaite
 from service.usecases.errors import Unprocessable
 
 Correction = Literal["bonferroni", "none"]
@@ -183,26 +183,27 @@ def _sub(cov: np.ndarray, columns: list[int | None]) -> np.ndarray:
     return out
 
 
-def _mahalanobis(d: np.ndarray, C: np.ndarray) -> tuple[float, int]:
-    """(d^T C^+ d, rank) over the components with positive variance."""
+def _mahalanobis(d: np.ndarray, Ca: np.ndarray, Cb: np.ndarray, fa: float = math.inf,
+                 fb: float = math.inf) -> tuple[float, int, float]:
+    """(T, k, nu) of the change d with covariance C = Ca + Cb: T = d^T C^+ d over the
+    components with positive variance, k the rank of C there, and nu the multivariate
+    Welch-Satterthwaite dof of C from the parts' dof, in the same rank-k subspace
+    (W = V_k w_k^-1/2: nu = k / sum_i tr((W^T C_i W)^2) / f_i; inf when no part has a
+    finite dof). A datum-deficient C (free network) is singular: its null space is left
+    out of T, k and nu alike."""
+    C = Ca + Cb
     free = np.diag(C) > _TINY
     if not free.any():
-        return 0.0, 0
-    Cf, df = C[np.ix_(free, free)], d[free]
-    w, V = np.linalg.eigh(Cf)
-    keep = w > w.max() * 1e-12
-    y = V[:, keep].T @ df
-    return float(np.sum(y**2 / w[keep])), int(keep.sum())
-
-
-def _nu(C: np.ndarray, Ca: np.ndarray, Cb: np.ndarray, fa: float, fb: float) -> float:
-    """Welch-Satterthwaite dof of C = Ca + Cb over its estimated components (inf when
-    neither part is estimated)."""
-    free = np.diag(C) > _TINY
-    if not free.any():
-        return math.inf
+        return 0.0, 0, math.inf
     ix = np.ix_(free, free)
-    return float(effective_dof(C[ix], [(Ca[ix], fa), (Cb[ix], fb)]))
+    w, V = np.linalg.eigh(C[ix])
+    keep = w > w.max() * 1e-12
+    W = V[:, keep] / np.sqrt(w[keep])
+    y = W.T @ d[free]
+    k = int(keep.sum())
+    den = sum(float(np.sum((W.T @ Ci[ix] @ W) ** 2)) / f
+              for Ci, f in ((Ca, fa), (Cb, fb)) if math.isfinite(f) and f > 0)
+    return float(y @ y), k, (k / den if den > 0 else math.inf)
 
 
 def _crit_t2(alpha: float, k: int, nu: float) -> float:
@@ -266,8 +267,7 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
         if fixed_moved:
             notes.append(f"{key}: datum-fixed components {fixed_moved} differ between the "
                          "versions; the datums are not the same")
-        t2, k = _mahalanobis(d, C)
-        nu = _nu(C, Ca, Cb, fa, fb)
+        t2, k, nu = _mahalanobis(d, Ca, Cb, fa, fb)
         crit = _crit_t2(alpha_station, k, nu) if k else None
         p = _p_t2(t2, k, nu) if k else None
         entry: dict[str, Any] = {
@@ -289,10 +289,8 @@ def compare(a: Extracted, b: Extracted, *, alpha: float = 0.05,
     if joint_d:
         dj = np.concatenate(joint_d)
         Cja, Cjb = _sub(a.covariance, joint_cols_a), _sub(b.covariance, joint_cols_b)
-        Cj = Cja + Cjb
-        t2, k = _mahalanobis(dj, Cj)
+        t2, k, nu = _mahalanobis(dj, Cja, Cjb, fa, fb)
         if k:
-            nu = _nu(Cj, Cja, Cjb, fa, fb)
             crit = _crit_t2(alpha, k, nu)
             global_test = {"statistic": t2, "dof": k, "dof_variance": _f(nu),
                            "critical_value": crit, "p_value": _p_t2(t2, k, nu),

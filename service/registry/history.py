@@ -9,7 +9,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from metrology.adjustment.coverage import coverage_dof
-from service.db.models import CalibrationVersion
+from service.db.models import VERSION_STATUSES, CalibrationVersion
 from service.registry.diff import Correction, Extracted, compare, extract
 from service.registry.versions import get_version, load_covariance, versions_with_covariance
 from service.usecases.errors import Unprocessable
@@ -100,16 +100,24 @@ def drift_timeline(db: Session, network_id: str, *, statuses: list[str] | None =
     return out
 
 
+#: versions the consecutive drift leaves out: a rejected calibration is not the network's
+CONSECUTIVE_SKIPS = ("rejected",)
+
+
 def consecutive_drift(db: Session, network_id: str, *, last: int = 20, alpha: float = 0.05,
                       correction: Correction = "bonferroni") -> dict[str, Any]:
-    """Per station: the change between each version and the one before it (the newest
-    ``last`` versions of the newest version's kind), each pair tested as in
-    :func:`diff_versions`. Lengths in mm (the versions' unit)."""
-    versions = versions_with_covariance(db, network_id)
+    """Per station: the change between each version and the one before it, over the newest
+    ``last`` versions that are not rejected (those of the newest one's kind), each pair
+    tested as in :func:`diff_versions` (``correction`` over the stations of a pair; none
+    across pairs: with n pairs an unchanged station is flagged in some pair up to n alpha
+    of the time). Lengths in mm (the versions' unit)."""
+    statuses = [s for s in VERSION_STATUSES if s not in CONSECUTIVE_SKIPS]
+    versions = versions_with_covariance(db, network_id, statuses, newest=last)
     kind = versions[-1].kind if versions else None
-    versions = [v for v in versions if v.kind == kind][-last:]
+    versions = [v for v in versions if v.kind == kind]
     out: dict[str, Any] = {"network_id": network_id, "alpha": alpha, "correction": correction,
-                           "kind": kind, "versions": [version_ref(v) for v in versions],
+                           "kind": kind, "last": last, "skipped_statuses": CONSECUTIVE_SKIPS,
+                           "versions": [version_ref(v) for v in versions],
                            "pairs": [], "stations": []}
     series: dict[str, list[dict[str, Any]]] = {}
     prev = extracted(versions[0]) if versions else None
@@ -125,8 +133,8 @@ def consecutive_drift(db: Session, network_id: str, *, last: int = 20, alpha: fl
                 "u_change": s["u_change"], "components": s["components"],
                 "distance": s.get("distance"), "u_distance": s.get("u_distance"),
                 "mahalanobis": s["mahalanobis"], "dof": s["dof"],
-                "dof_variance": s["dof_variance"], "p_value": s["p_value"],
-                "significant": s["significant"]})
+                "dof_variance": s["dof_variance"], "critical_value": s["critical_value"],
+                "p_value": s["p_value"], "significant": s["significant"]})
         prev = cur
     out["stations"] = [{"station": k, "steps": steps,
                         "drift_detected": any(p["significant"] for p in steps)}

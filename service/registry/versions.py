@@ -206,14 +206,25 @@ def list_versions(db: Session, network_id: str, *, status: str | None = None,
 
 
 def versions_with_covariance(db: Session, network_id: str,
-                             statuses: list[str] | None = None) -> list[CalibrationVersion]:
-    """All versions of a network by number, covariances loaded (for drift timelines)."""
+                             statuses: list[str] | None = None,
+                             newest: int | None = None) -> list[CalibrationVersion]:
+    """A network's versions by number (only ``statuses`` if given; only the ``newest`` n
+    if given), covariances loaded (for drift timelines)."""
     _require_network(db, network_id)
     stmt = (_by_network(network_id).options(undefer(CalibrationVersion.covariance))
-            .order_by(CalibrationVersion.number))
+            .order_by(CalibrationVersion.number.desc()))
     if statuses:
         stmt = stmt.where(CalibrationVersion.status.in_(statuses))
-    return list(db.execute(stmt).scalars())
+    if newest is not None:
+        stmt = stmt.limit(newest)
+    return list(db.execute(stmt).scalars())[::-1]
+
+
+def version_numbers(db: Session, network_id: str) -> list[int]:
+    """Every version number of a network, ascending."""
+    return list(db.execute(select(CalibrationVersion.number)
+                           .where(CalibrationVersion.network_id == network_id)
+                           .order_by(CalibrationVersion.number)).scalars())
 
 
 def versions_overview(db: Session, network_ids: list[str]) -> dict[str, dict[str, Any]]:

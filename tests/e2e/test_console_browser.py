@@ -200,7 +200,7 @@ def _walk_through(d, base: str, keys: dict[str, str], shots) -> None:
     assert d.switch_to.active_element.get_attribute("id") == "main"
     # networks of plant-a only, with active version and last verdict
     cookie = d.get_cookie("lvmcal_console")
-    assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
+    assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Lax"
     assert d.execute_script("return document.cookie").find("lvmcal_console") == -1
     rows = {r.get_attribute("data-network"): r for r in _els(d, "#networks tbody tr")}
     assert set(rows) == {"cell-a", "cell-f"}

@@ -112,7 +112,7 @@ def test_the_cookie_is_httponly_secure_strict_and_the_token_is_hashed_at_rest(si
                   if v.startswith("lvmcal_console="))
     attrs = {a.strip().split("=")[0].lower() for a in cookie.split(";")[1:]}
     assert {"httponly", "secure", "path", "samesite", "max-age"} <= attrs
-    assert "samesite=strict" in cookie.lower() and "path=/console" in cookie.lower()
+    assert "samesite=lax" in cookie.lower() and "path=/console" in cookie.lower()
     value = cookie.split(";")[0].split("=", 1)[1]
     assert len(value) >= 40
     with get_engine().connect() as conn:  # no column of any table holds the token
@@ -402,3 +402,77 @@ def test_sign_in_warns_when_the_secure_cookie_would_be_dropped(site):
     behind_tls = TestClient(app, base_url="http://plant-server.example").get(
         "/console/sign-in", headers={"X-Forwarded-Proto": "https"}).text
     assert 'id="insecure"' not in behind_tls
+
+
+def test_a_failed_job_is_listed_with_its_reason(site):
+    app, keys = site
+    api = browser(app)
+    r = api.post("/v1/sessions", json=selfcal_upload("cell-a", np.zeros((10, 4)), 0.001),
+                 headers={"Authorization": f"Bearer {keys['Sam']}"})
+    job = r.json()["job"]["id"]
+    assert execute_job(job, "test-worker") == "failed"
+    c, _ = sign_in(app, keys["Rita"])
+    page = c.get("/console/jobs?status=failed")
+    assert page.status_code == 200
+    row = re.search(rf'<tr data-job="{job}" data-status="failed">.*?</tr>', page.text, re.S)
+    assert row and "no_convergence" in row.group(0) and "FAIL" in row.group(0)
+    assert "data.stations[].nominal" in row.group(0)  # the field the reason names
+    report = c.get(f"/console/jobs/{job}/report.html")  # built from the job's error
+    assert report.status_code == 200 and "no_convergence" in report.text
+
+
+def test_a_form_posted_after_the_session_ended_returns_to_its_page(site):
+    app, keys = site
+    c, csrf = sign_in(app, keys["Rita"])
+    state = state_of(c, "/console/networks/cell-a/versions/1")
+    with unit_of_work() as db:
+        db.execute(update(ConsoleSession).values(expires_at=utcnow() - timedelta(seconds=1)))
+    r = c.post("/console/networks/cell-a/versions/1/approve", headers=SAME_ORIGIN,
+               data={"csrf": csrf, "state": state, "meaning": "reviewed"})
+    assert r.status_code == 303
+    assert "next=%2Fconsole%2Fnetworks%2Fcell-a%2Fversions%2F1&" in r.headers["location"]
+    r = c.get("/console/networks/cell-a/versions/2?compare=1")
+    assert "next=%2Fconsole%2Fnetworks%2Fcell-a%2Fversions%2F2%3Fcompare%3D1" in \
+        r.headers["location"]
+
+
+def test_origins_behind_a_proxy(site, monkeypatch):
+    app, keys = site
+    c, csrf = sign_in(app, keys["Rita"])
+    verify = {"csrf": csrf}
+    proxied = {"Origin": "https://metrology.plant.example",
+               "X-Forwarded-Host": "metrology.plant.example"}
+    assert c.post("/console/audit/verify", data=verify, headers=proxied).status_code == 200
+    public = {"Origin": "https://metrology.plant.example"}
+    assert c.post("/console/audit/verify", data=verify, headers=public).status_code == 403
+    monkeypatch.setenv("LVMCAL_CONSOLE_ORIGINS", '["https://metrology.plant.example"]')
+    get_settings.cache_clear()
+    assert c.post("/console/audit/verify", data=verify, headers=public).status_code == 200
+
+
+def test_reports_shown_by_the_console_are_sandboxed(site):
+    app, keys = site
+    c, _ = sign_in(app, keys["Rita"])
+    job = re.findall(r'data-job="([0-9a-f]+)"', c.get("/console/jobs?network_id=cell-a").text)[0]
+    render_report(job)
+    r = c.get("/console/networks/cell-a/versions/3/report.html")
+    assert r.status_code == 200
+    csp = r.headers["content-security-policy"]
+    assert csp.startswith("sandbox") and "default-src 'none'" in csp and "script" not in csp
+
+
+def test_drift_between_consecutive_versions_leaves_rejected_ones_out(site):
+    app, keys = site
+    rita, csrf = sign_in(app, keys["Rita"])
+    before = rita.get("/console/networks/cell-a").text
+    assert "v1 → v2" in before and "v2 → v3" in before
+    r = rita.post("/console/networks/cell-a/versions/2/reject", headers=SAME_ORIGIN, data={
+        "csrf": csrf, "reason": "wrong targets", "state": state_of(
+            rita, "/console/networks/cell-a/versions/2")})
+    assert r.status_code == 303
+    after = rita.get("/console/networks/cell-a").text
+    assert "v1 → v3" in after and "v1 → v2" not in after and "v2 → v3" not in after
+    ratio = re.findall(r"<td>([0-9.e+-]+) \((\d); ([0-9.]+|∞)\)</td>\s*<td>([0-9.e+-]+)</td>",
+                       after)
+    assert len(ratio) == 3 and {k for _, k, _, _ in ratio} <= {"1", "2", "3"}
+    assert all(nu != "∞" for _, _, nu, _ in ratio)  # s0^2-scaled: a finite dof

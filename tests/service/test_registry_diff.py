@@ -167,3 +167,21 @@ def test_diff_and_drift_endpoints_from_real_self_calibrations(client, network):
     assert client.get(f"{BASE}/diff", params={"from": 1, "to": 9}).status_code == 404
     assert client.get(f"{BASE}/diff", params={"from": 1, "to": 2, "alpha": 2}
                       ).status_code == 422
+
+
+def test_dof_of_a_singular_combined_covariance_is_taken_in_its_rank_subspace():
+    """A free-network datum leaves C = Ca + Cb singular (rank 18 of 24). For proportional
+    parts the Welch-Satterthwaite dof is known in closed form: (sa + sb)^2 /
+    (sa^2 / fa + sb^2 / fb), 22 for equal parts of 11 dof each, 19.8 for Ca = 2 Cb."""
+    from service.registry.diff import _mahalanobis
+
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(24, 18))
+    Q = A @ A.T  # rank 18
+    d = A @ rng.normal(size=18)
+    for sa, sb, want in ((1.0, 1.0, 22.0), (2.0, 1.0, 9.0 / (4 / 11 + 1 / 11))):
+        t2, k, nu = _mahalanobis(d, sa * Q, sb * Q, 11.0, 11.0)
+        assert k == 18
+        assert nu == pytest.approx(want, rel=1e-9)
+        assert t2 == pytest.approx(float(d @ np.linalg.pinv((sa + sb) * Q) @ d), rel=1e-6)
+    assert _mahalanobis(d, Q, Q)[2] == float("inf")  # a-priori covariances: chi-square

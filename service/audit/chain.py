@@ -37,6 +37,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.audit.settings import AuditKey, AuditKeyError, load_key, require_key
+from service.db.jsonvalues import stored_form
 from service.db.models import AuditEvent, AuditHead, utcnow
 
 GENESIS = "0" * 64
@@ -157,7 +158,7 @@ def append_event(
         network_id=network_id,
         before_sha256=before_sha256,
         after_sha256=after_sha256,
-        details=details or {},
+        details=stored_form(details or {}),  # as every backend gives it back (no -0.0)
         prev_hash=head.hash,
         site_id=site_id,
     )

@@ -32,6 +32,7 @@ from sqlalchemy.orm import Session, undefer
 
 import metrology
 from service.audit import append_event
+from service.db.jsonvalues import hashed_form, stored_form
 from service.db.models import CalibrationVersion, Network
 from service.registry.arrays import pack, unpack
 from service.usecases.errors import NotFound
@@ -53,7 +54,10 @@ class NewCalibration:
 
 
 def _canonical(body: dict[str, Any]) -> str:
-    return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    """Sorted, compact JSON of ``body`` in :func:`service.db.jsonvalues.hashed_form` (the
+    same text before and after a PostgreSQL JSONB round trip)."""
+    return json.dumps(hashed_form(body), sort_keys=True, separators=(",", ":"),
+                      ensure_ascii=True)
 
 
 def content_hash(parameters: dict, covariance_sha256: str, datum: dict, inputs: list,
@@ -118,16 +122,19 @@ def create_version(db: Session, *, network_id: str, job_id: str, calib: NewCalib
     net.last_version += 1
     raw, shape, dtype, cov_sha = pack(calib.covariance)
     solver = {"software": "lvmcal", "version": metrology.__version__, **calib.solver}
+    # what is hashed is stored as every backend gives it back (no -0.0: JSONB drops it)
+    params, datum, inputs = (stored_form(x) for x in (calib.parameters, calib.datum, inputs))
     version = CalibrationVersion(
         network_id=network_id, number=net.last_version, status="candidate", kind=calib.kind,
-        job_id=job_id, parameters=calib.parameters, parameter_names=list(calib.parameter_names),
-        datum=calib.datum, variance_factor=calib.variance_factor, dof=calib.dof,
-        residual_stats=calib.residual_stats, covariance=raw, covariance_shape=shape,
-        covariance_dtype=dtype, covariance_sha256=cov_sha, inputs=inputs, solver=solver,
-        created_by=actor, qa=dict(qa) if qa else None,
+        job_id=job_id, parameters=params, parameter_names=list(calib.parameter_names),
+        datum=datum, variance_factor=stored_form(calib.variance_factor), dof=calib.dof,
+        residual_stats=stored_form(calib.residual_stats), covariance=raw,
+        covariance_shape=shape, covariance_dtype=dtype, covariance_sha256=cov_sha,
+        inputs=inputs, solver=stored_form(solver), created_by=actor,
+        qa=stored_form(dict(qa)) if qa else None,
         qa_verdict=(qa or {}).get("verdict", {}).get("status") if qa else None,
     )
-    version.content_sha256 = content_hash(calib.parameters, cov_sha, calib.datum, inputs,
+    version.content_sha256 = content_hash(params, cov_sha, datum, inputs,
                                           **_provenance(version))
     db.add(version)
     db.flush()

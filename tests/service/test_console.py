@@ -314,7 +314,8 @@ def test_the_audit_pages_need_the_audit_permission(site):
     ann, csrf = sign_in(app, keys["Ann"])  # an auditor: reads and verifies, never reviews
     r = ann.post("/console/audit/verify", data={"csrf": csrf, "versions": "true"},
                  headers=SAME_ORIGIN)
-    assert r.status_code == 200 and 'data-valid="true"' in r.text and "versions re-hashed" in r.text
+    assert r.status_code == 200 and 'data-valid="true"' in r.text, r.text.split("<main")[1][:1500]
+    assert "versions re-hashed" in r.text
     assert 'id="approve-form"' not in ann.get("/console/networks/cell-a/versions/1").text
 
 

@@ -147,3 +147,20 @@ def test_database_refuses_changing_or_deleting_a_version(env):
     with unit_of_work() as db:
         assert db.scalar(select(func.count()).select_from(CalibrationVersion)) == 1
         assert get_version(db, net, 1).status == "candidate"
+
+
+def test_content_with_negative_zero_and_huge_floats_verifies_on_every_backend(env):
+    """PostgreSQL's JSONB reads -0.0 back as 0.0 and 1.5e+300 as an int; the version's
+    content hash must still verify after that round trip (it did not: an auditor's
+    'verify versions' reported untouched versions as altered on PostgreSQL)."""
+    net = make_network()
+    calib = calibration_from(NOMINAL_STATIONS, np.eye(9) * 1e-4)
+    calib.parameters["stations"][0] = [-0.0, 0.0, -0.0]
+    calib.parameters["extra"] = {"huge": 1.5e300, "tiny": -0.0, "big": 1e16, "n": 3}
+    calib.residual_stats["max_abs"] = -0.0
+    number = add_version(net, calib)
+    with unit_of_work() as db:
+        v = get_version(db, net, number, covariance=True)
+        assert verify_content(v) == []
+        assert v.parameters["extra"]["n"] == 3
+        assert float(v.parameters["extra"]["huge"]) == 1.5e300

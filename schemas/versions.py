@@ -129,6 +129,13 @@ class TransitionOut(BaseModel):
         None, description="Activation: the previously active version, now superseded.")
 
 
+#: the Welch-Satterthwaite dof of a change's covariance (diff, drift)
+DofVariance = Annotated[float | None, Field(
+    description="Welch-Satterthwaite dof of the combined covariance's estimated variance "
+    "factors (null: infinite, a-priori covariances); the test uses F(dof, dof_variance) "
+    "(Student t for one component), chi-square when null.")]
+
+
 class VersionRef(BaseModel):
     number: int
     id: str
@@ -153,10 +160,7 @@ class ParameterChange(BaseModel):
     u_change: float | None = Field(description="sqrt(var_from + var_to).")
     z: float | None = Field(description="change / u_change; null for datum-fixed components.")
     fixed: bool
-    dof_variance: float | None = Field(
-        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
-        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
-        "dof_variance) (Student t for one component), chi-square when null.")
+    dof_variance: DofVariance = None
     critical_value: float | None = Field(
         None, description="|z| above which the change is significant: Student t at "
         "dof_variance and alpha_per_parameter (normal when dof_variance is null).")
@@ -171,10 +175,7 @@ class StationChange(BaseModel):
     u_change: list[float | None]
     mahalanobis: float = Field(description="d^T (C_from + C_to)^-1 d over estimated components.")
     dof: int
-    dof_variance: float | None = Field(
-        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
-        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
-        "dof_variance) (Student t for one component), chi-square when null.")
+    dof_variance: DofVariance = None
     p_value: float | None
     critical_value: float | None
     significant: bool
@@ -185,10 +186,7 @@ class StationChange(BaseModel):
 class GlobalTest(BaseModel):
     statistic: float
     dof: int
-    dof_variance: float | None = Field(
-        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
-        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
-        "dof_variance) (Student t for one component), chi-square when null.")
+    dof_variance: DofVariance = None
     critical_value: float
     p_value: float
     alpha: float
@@ -226,10 +224,7 @@ class DriftPoint(BaseModel):
     u_distance: float | None
     mahalanobis: float
     dof: int
-    dof_variance: float | None = Field(
-        None, description="Welch-Satterthwaite dof of the combined covariance's estimated "
-        "variance factors (null: infinite, a-priori covariances); the test uses F(dof, "
-        "dof_variance) (Student t for one component), chi-square when null.")
+    dof_variance: DofVariance = None
     p_value: float | None
     significant: bool
 
@@ -247,6 +242,55 @@ class DriftOut(BaseModel):
     reference: VersionRef | None = Field(description="The first version: changes are from it.")
     versions: list[VersionRef]
     stations: list[StationDrift]
+
+
+class DriftStep(BaseModel):
+    """One station's change from a version to the next one, tested as in the diff."""
+
+    from_: int = Field(alias="from")
+    to: int
+    components: list[str]
+    change: list[float | None] = Field(description="Change per component (mm; rotations rad).")
+    u_change: list[float | None]
+    distance: float | None = Field(description="|change| of the position, mm.")
+    u_distance: float | None = Field(description="Standard uncertainty along the change, mm.")
+    mahalanobis: float
+    dof: int
+    dof_variance: DofVariance = None
+    critical_value: float | None = Field(description="Critical value of mahalanobis at the "
+                                         "pair's per-station alpha.")
+    p_value: float | None
+    significant: bool
+
+    model_config = {"populate_by_name": True}
+
+
+class StationSteps(BaseModel):
+    station: str
+    steps: list[DriftStep]
+    drift_detected: bool = Field(description="Significant in some pair (no correction across "
+                                 "pairs: over n pairs up to n alpha for an unchanged station).")
+
+
+class DriftPair(BaseModel):
+    from_: int = Field(alias="from")
+    to: int
+    notes: list[str]
+
+    model_config = {"populate_by_name": True}
+
+
+class ConsecutiveDriftOut(BaseModel):
+    network_id: str
+    alpha: float
+    correction: Literal["bonferroni", "none"]
+    kind: str | None = Field(description="The kind of the newest version; only versions of it "
+                             "are compared.")
+    last: int = Field(description="At most this many newest versions were compared.")
+    skipped_statuses: list[VersionStatus] = Field(description="Versions left out.")
+    versions: list[VersionRef]
+    pairs: list[DriftPair]
+    stations: list[StationSteps]
 
 
 class AuditEventOut(BaseModel):

@@ -267,6 +267,11 @@ class LvmcalClient:
     def get_version_covariance(self, network_id: str, number: int) -> dict:
         return self._json("get_version_covariance", network_id=network_id, number=number)
 
+    def get_consecutive_drift(self, network_id: str, **params: Any) -> dict:
+        """Each station's drift between consecutive versions (``last``, ``alpha``,
+        ``correction``)."""
+        return self._json("get_consecutive_drift", network_id=network_id, params=params)
+
     def diff_versions(self, network_id: str, from_: int, to: int, **params: Any) -> dict:
         return self._json("diff_versions", network_id=network_id,
                           params={"from": from_, "to": to, **params})

@@ -240,7 +240,7 @@ def network(request: Request, network_id: str, cursor: str | None = Query(None, 
     net = visible_network(db, network_id, who.actor.site)
     listed = version_routes.list_versions(network_id, status=None, kind=None, limit=50,
                                           cursor=cursor, db=db)
-    drift = history.consecutive_drift(db, network_id)
+    drift = history.consecutive_drift(db, network_id)  # as GET .../drift/consecutive
     return page(request, "network.html", {
         "net": net, "versions": listed.items, "next": _page_link(request, listed.next_cursor),
         "first": _first_link(request, cursor), "drift": drift,

@@ -406,15 +406,10 @@ def _transmitters(p: Mapping[str, Any], names: list[str], cov: np.ndarray,
              else [None] * 6)
         uc = [None] * 3
         if est:
-            cc = centre_covariance(R, T, cov[np.ix_(cols, cols)])
+            cc = transmitter_centre_cov(R, T, cov[np.ix_(cols, cols)])  # as the report
             uc = [math.sqrt(max(float(cc[a, a]), 0.0)) for a in range(3)]
         rows.append([tid, i in fixed, *map(float, -R.T @ T), *uc,
                      *map(float, rotation_to_vector(R)), *map(float, T), *u,
                      *(None if s is None else k1 * s for s in u), k1])
     return _write(TRANSMITTER_COLUMNS, rows)
 
-
-def centre_covariance(R: np.ndarray, T: np.ndarray, C6: np.ndarray) -> np.ndarray:
-    """Covariance (3, 3) mm^2 of a transmitter's head centre c = -R^T T from its pose
-    covariance (the version report's own function, so CSV and report agree)."""
-    return transmitter_centre_cov(R, T, C6)

@@ -34,19 +34,20 @@ def site_network_ids(site: str) -> Select:
     return select(Network.id).where(Network.site_id == site)
 
 
+def _visible(db: Session, model: type[Job] | type[MeasurementSession], what: str,
+             object_id: str, site: str):
+    row = db.get(model, object_id)
+    if row is None:
+        raise NotFound(f"{what} {object_id!r} not found")
+    require_visible(db, row.network_id, site, f"{what} {object_id!r}")
+    return row
+
+
 def visible_job(db: Session, job_id: str, site: str) -> Job:
     """The job if its network belongs to ``site``; 404 (as if absent) otherwise."""
-    job = db.get(Job, job_id)
-    if job is None:
-        raise NotFound(f"job {job_id!r} not found")
-    require_visible(db, job.network_id, site, f"job {job_id!r}")
-    return job
+    return _visible(db, Job, "job", job_id, site)
 
 
 def visible_session(db: Session, session_id: str, site: str) -> MeasurementSession:
     """The session if its network belongs to ``site``; 404 (as if absent) otherwise."""
-    sess = db.get(MeasurementSession, session_id)
-    if sess is None:
-        raise NotFound(f"session {session_id!r} not found")
-    require_visible(db, sess.network_id, site, f"session {session_id!r}")
-    return sess
+    return _visible(db, MeasurementSession, "session", session_id, site)

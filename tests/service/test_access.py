@@ -35,6 +35,7 @@ POLICY: dict[str, str | None] = {
     "list_versions": "read", "get_active_version": "read", "diff_versions": "read",
     "get_version": "read", "get_version_covariance": "read", "get_version_record": "read",
     "get_version_report": "read", "get_version_report_as": "read", "get_drift": "read",
+    "get_consecutive_drift": "read",
     "approve_version": "review", "reject_version": "review", "activate_version": "review",
     "retire_version": "review",
     "list_audit_events": "audit", "verify_audit_chain": "audit",

@@ -477,3 +477,25 @@ def test_drift_between_consecutive_versions_leaves_rejected_ones_out(site):
                        after)
     assert len(ratio) == 3 and {k for _, k, _, _ in ratio} <= {"1", "2", "3"}
     assert all(nu != "∞" for _, _, nu, _ in ratio)  # s0^2-scaled: a finite dof
+
+
+def test_consecutive_drift_is_the_pairwise_diffs_of_the_api(site):
+    """GET .../drift/consecutive (what the console plots) agrees with the diff of each pair
+    of consecutive versions, station by station."""
+    app, keys = site
+    api = browser(app)
+    h = {"Authorization": f"Bearer {keys['Sam']}"}
+    drift = api.get("/v1/networks/cell-a/drift/consecutive", headers=h).json()
+    assert [(p["from"], p["to"]) for p in drift["pairs"]] == [(1, 2), (2, 3)]
+    for st in drift["stations"]:
+        for step in st["steps"]:
+            diff = api.get(f"/v1/networks/cell-a/versions/diff?from={step['from']}"
+                           f"&to={step['to']}", headers=h).json()
+            same = next(s for s in diff["stations"] if s["station"] == st["station"])
+            for key in ("mahalanobis", "dof", "dof_variance", "critical_value", "p_value",
+                        "significant", "distance"):
+                assert step[key] == same[key], (st["station"], step, key)
+    assert api.get("/v1/networks/cell-a/drift/consecutive?last=1", headers=h
+                   ).status_code == 422
+    other = {"Authorization": f"Bearer {keys['Bea']}"}
+    assert api.get("/v1/networks/cell-a/drift/consecutive", headers=other).status_code == 404

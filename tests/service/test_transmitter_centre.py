@@ -1,12 +1,12 @@
-"""The centre covariance of a wMPS transmitter (reports and stations.csv) against finite
-differences of c = -Rᵀ T under the engine's left perturbation R = Exp([δ]×) R̂."""
+"""The centre covariance of a wMPS transmitter against finite differences of c = -Rᵀ T
+under the engine's left perturbation R = Exp([δ]×) R̂. The version report and stations.csv
+both call this one function (service.registry.tables uses it directly)."""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from service.registry.tables import centre_covariance
 from service.reports.checks.tables import transmitter_centre_cov
 
 
@@ -28,4 +28,3 @@ def test_centre_covariance_matches_finite_differences():
         want = J @ C6 @ J.T
         got = transmitter_centre_cov(R0, T0, C6)
         assert np.allclose(got, want, rtol=1e-5, atol=1e-12), (got, want)
-        assert np.array_equal(centre_covariance(R0, T0, C6), got)  # CSV = report

@@ -27,7 +27,6 @@ from service.usecases import sessions as sessions_uc
 from service.usecases.errors import Unprocessable
 from service.usecases.pagination import Cursor
 from service.usecases.reports import report_state
-from service.usecases.scope import visible_job, visible_session
 
 router = APIRouter(tags=["sessions and jobs"])
 _CONTENT_TYPE_MAX = MeasurementSession.content_type.type.length  # stored verbatim
@@ -181,9 +180,8 @@ _RETRY_QUEUE_FULL_S = 15
 
 @router.get("/sessions/{session_id}", dependencies=[Depends(session_in_site)],
             summary="A session's metadata")
-def get_session(session_id: str, db: Session = Depends(db_session),
-                actor: Actor = Depends(requires("read"))) -> dict:
-    s = visible_session(db, session_id, actor.site)
+def get_session(session_id: str, db: Session = Depends(db_session)) -> dict:
+    s = sessions_uc.get_session_row(db, session_id)  # its site: session_in_site
     return {"id": s.id, "network_id": s.network_id, "kind": s.kind, "sha256": s.sha256,
             "size_bytes": s.size_bytes, "content_type": s.content_type,
             "measured_at": s.measured_at, "operator": s.operator,
@@ -193,10 +191,8 @@ def get_session(session_id: str, db: Session = Depends(db_session),
 
 @router.get("/sessions/{session_id}/raw", dependencies=[Depends(session_in_site)],
             summary="The upload exactly as received")
-def get_session_raw(session_id: str, db: Session = Depends(db_session),
-                    actor: Actor = Depends(requires("read"))) -> Response:
-    visible_session(db, session_id, actor.site)
-    s = sessions_uc.get_session_row(db, session_id)
+def get_session_raw(session_id: str, db: Session = Depends(db_session)) -> Response:
+    s = sessions_uc.get_session_row(db, session_id)  # its site: session_in_site
     return Response(s.raw, media_type=s.content_type,
                     headers={"Digest": f"sha-256={s.sha256}", "ETag": f'"{s.sha256}"'})
 
@@ -217,9 +213,8 @@ def list_jobs(network_id: str | None = Query(None, max_length=64),
 
 @router.get("/jobs/{job_id}", response_model=JobOut,
             dependencies=[Depends(job_in_site)], summary="A job's state")
-def get_job(job_id: str, response: Response, db: Session = Depends(db_session),
-            actor: Actor = Depends(requires("read"))) -> JobOut:
-    out = jobs_out(db, [visible_job(db, job_id, actor.site)])[0]
+def get_job(job_id: str, response: Response, db: Session = Depends(db_session)) -> JobOut:
+    out = jobs_out(db, [jobs_uc.get_job(db, job_id)])[0]  # its site: job_in_site
     if out.status in ("queued", "running"):  # polling stays: when to ask again
         response.headers["Retry-After"] = "1"
     return out
@@ -228,9 +223,8 @@ def get_job(job_id: str, response: Response, db: Session = Depends(db_session),
 @router.get("/jobs/{job_id}/result", response_model=JobResultOut,
             dependencies=[Depends(job_in_site)],
             summary="A succeeded job's result (409 while it is not finished)")
-def get_job_result(job_id: str, request: Request, db: Session = Depends(db_session),
-                   actor: Actor = Depends(requires("read"))):
-    job = visible_job(db, job_id, actor.site)
+def get_job_result(job_id: str, request: Request, db: Session = Depends(db_session)):
+    job = jobs_uc.get_job(db, job_id)  # its site: job_in_site
     if job.status != "succeeded":
         pending = job.status in ("queued", "running")
         return problem(409, "Job has no result", detail=f"job is {job.status}",

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 from schemas.versions import (
     ActivateBody,
     ApproveBody,
+    ConsecutiveDriftOut,
     CovarianceInfo,
     CovarianceOut,
     DiffOut,
@@ -263,3 +264,15 @@ def drift(network_id: str, status: list[VersionStatus] | None = Query(None),
     return _json(DriftOut.model_validate(history.drift_timeline(
         db, network_id, statuses=status, alpha=alpha, correction=correction)))
 
+
+
+@router.get("/drift/consecutive", response_model=ConsecutiveDriftOut,
+            summary="Drift per station between consecutive versions (rejected ones left out; "
+                    "the console's history plot)")
+def get_consecutive_drift(network_id: str,
+                          last: int = Query(20, ge=2, le=200, description="Compare at most "
+                                            "this many newest versions."),
+                          alpha: Alpha = 0.05, correction: Correction = "bonferroni",
+                          db: Session = Depends(db_session)):
+    return _json(ConsecutiveDriftOut.model_validate(history.consecutive_drift(
+        db, network_id, last=last, alpha=alpha, correction=correction)))

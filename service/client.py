@@ -253,10 +253,11 @@ class LvmcalClient:
 
     def list_versions(self, network_id: str, *, status: str | None = None,
                       kind: str | None = None, limit: int | None = None,
-                      cursor: str | None = None) -> dict:
+                      cursor: str | None = None, order: str | None = None) -> dict:
+        """One page of versions by number (``order="desc"``: newest first)."""
         return self._json("list_versions", network_id=network_id,
                           params={"status": status, "kind": kind, "limit": limit,
-                                  "cursor": cursor})
+                                  "cursor": cursor, "order": order})
 
     def get_version(self, network_id: str, number: int) -> dict:
         return self._json("get_version", network_id=network_id, number=number)

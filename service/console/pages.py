@@ -239,7 +239,7 @@ def network(request: Request, network_id: str, cursor: str | None = Query(None, 
     who.actor.require_permission("read")
     net = visible_network(db, network_id, who.actor.site)
     listed = version_routes.list_versions(network_id, status=None, kind=None, limit=50,
-                                          cursor=cursor, db=db)
+                                          cursor=cursor, order="desc", db=db)
     drift = history.consecutive_drift(db, network_id)  # as GET .../drift/consecutive
     return page(request, "network.html", {
         "net": net, "versions": listed.items, "next": _page_link(request, listed.next_cursor),

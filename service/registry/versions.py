@@ -198,17 +198,20 @@ def get_active(db: Session, network_id: str) -> CalibrationVersion:
 
 
 def list_versions(db: Session, network_id: str, *, status: str | None = None,
-                  kind: str | None = None, limit: int = 50,
-                  after: int | None = None) -> list[CalibrationVersion]:
-    """Versions by ascending number, after cursor ``after`` (a version number)."""
+                  kind: str | None = None, limit: int = 50, after: int | None = None,
+                  newest_first: bool = False) -> list[CalibrationVersion]:
+    """Versions by ascending number (descending with ``newest_first``), after cursor
+    ``after`` (a version number)."""
     _require_network(db, network_id)
-    stmt = _by_network(network_id).order_by(CalibrationVersion.number).limit(limit)
+    number = CalibrationVersion.number
+    stmt = _by_network(network_id).order_by(number.desc() if newest_first else number)
+    stmt = stmt.limit(limit)
     if status:
         stmt = stmt.where(CalibrationVersion.status == status)
     if kind:
         stmt = stmt.where(CalibrationVersion.kind == kind)
     if after is not None:
-        stmt = stmt.where(CalibrationVersion.number > after)
+        stmt = stmt.where(number < after if newest_first else number > after)
     return list(db.execute(stmt).scalars())
 
 

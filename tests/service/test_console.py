@@ -499,3 +499,44 @@ def test_consecutive_drift_is_the_pairwise_diffs_of_the_api(site):
                    ).status_code == 422
     other = {"Authorization": f"Bearer {keys['Bea']}"}
     assert api.get("/v1/networks/cell-a/drift/consecutive", headers=other).status_code == 404
+
+
+def test_a_wmps_network_renders_with_rotations_in_rad(site):
+    """Transmitter poses: rotations (rad) and translations (mm) in the diff; the drift of
+    the head positions between the two orientations; no template assumes stations xyz."""
+    from tests.support.wmps_sessions import orientation_upload
+
+    app, keys = site
+    api = browser(app)
+    h = {"Authorization": f"Bearer {keys['Rob']}"}
+    assert api.post("/v1/networks", json={"id": "hall-w", "name": "W", "kind": "wmps"},
+                    headers=h).status_code == 201
+    for seed in (1, 2):
+        _, body = orientation_upload("hall-w", seed=seed)
+        r = api.post("/v1/sessions", json=body, headers=h)
+        assert r.status_code == 202, r.text
+        assert execute_job(r.json()["job"]["id"], "test-worker") == "succeeded"
+    c, _ = sign_in(app, keys["Rita"])
+    history = c.get("/console/networks/hall-w")
+    assert history.status_code == 200 and "wmps.orientation" in history.text
+    assert 'id="drift-table"' in history.text and "v1 → v2" in history.text
+    diff = c.get("/console/networks/hall-w/versions/2?compare=1")
+    assert diff.status_code == 200
+    assert "rot_x, rot_y, rot_z, T_x, T_y, T_z" in diff.text and "rotations in rad" in diff.text
+    assert re.search(r"<th scope=\"row\">T1\.rot_x</th>", diff.text)
+
+
+def test_the_timeline_is_newest_first_and_pages_like_the_api(site):
+    app, keys = site
+    api = browser(app)
+    h = {"Authorization": f"Bearer {keys['Sam']}"}
+    desc = api.get("/v1/networks/cell-a/versions?order=desc&limit=2", headers=h).json()
+    assert [v["number"] for v in desc["items"]] == [3, 2]
+    rest = api.get(f"/v1/networks/cell-a/versions?order=desc&limit=2&cursor="
+                   f"{desc['next_cursor']}", headers=h).json()
+    assert [v["number"] for v in rest["items"]] == [1] and rest["next_cursor"] is None
+    asc = api.get("/v1/networks/cell-a/versions", headers=h).json()
+    assert [v["number"] for v in asc["items"]] == [1, 2, 3]  # the default is unchanged
+    c, _ = sign_in(app, keys["Sam"])
+    page = c.get("/console/networks/cell-a").text
+    assert re.findall(r'<li data-version="(\d+)"', page) == ["3", "2", "1"]

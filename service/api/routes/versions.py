@@ -3,7 +3,7 @@ drift timeline, covariance and the filed calibration record."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.encoders import jsonable_encoder
@@ -126,9 +126,13 @@ def _json(body, etag: str | None = None, **headers: str) -> JSONResponse:
 def list_versions(network_id: str, status: VersionStatus | None = None,
                   kind: str | None = Query(None, max_length=64),
                   limit: int = Query(50, ge=1, le=500), cursor: Cursor = None,
+                  order: Literal["asc", "desc"] = Query(
+                      "asc", description="By version number; desc: newest first (pass the "
+                      "same order with the cursor)."),
                   db: Session = Depends(db_session)) -> VersionList:
     rows = registry.list_versions(db, network_id, status=status, kind=kind, limit=limit,
-                                  after=decode_cursor(cursor, int))
+                                  after=decode_cursor(cursor, int),
+                                  newest_first=order == "desc")
     return VersionList(items=[summary_out(v) for v in rows],
                        next_cursor=encode_cursor(rows[-1].number) if len(rows) == limit
                        else None)

@@ -38,11 +38,7 @@ import copy
 import json
 import os
 import platform
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -53,6 +49,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.harness import Server, pct  # noqa: E402
 from service.api.examples import NETWORK_EXAMPLES, UPLOAD_EXAMPLES  # noqa: E402
 
 REVIEWER = {"X-Actor": "load.reviewer", "X-Roles": "reviewer"}
@@ -60,75 +57,6 @@ SUBMITTER = {"X-Actor": "load.mes", "X-Roles": "submitter"}
 POLL_S = 0.02
 JOB_DEADLINE_S = 300.0
 DB_NAME = "lvmcal_load"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _pct(xs: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
-
-
-class Server:
-    """``lvmcal serve`` in a subprocess with its own data directory (and database)."""
-
-    def __init__(self, mode: str, pg: str, redis_url: str, workers: int | None):
-        self.port = _free_port()
-        self.tmp = tempfile.TemporaryDirectory(prefix="lvmcal-load-")
-        env = {**os.environ, "LVMCAL_DATA_DIR": self.tmp.name}
-        for k in ("LVMCAL_DATABASE_URL", "LVMCAL_BROKER_URL"):
-            env.pop(k, None)
-        self.db_url = f"sqlite:///{self.tmp.name}/lvmcal.sqlite3"  # settings.sqlalchemy_url
-        if mode == "distributed":
-            import redis
-            import sqlalchemy as sa
-
-            admin = sa.create_engine(pg + "/postgres", isolation_level="AUTOCOMMIT")
-            with admin.connect() as c:
-                c.execute(sa.text(f"DROP DATABASE IF EXISTS {DB_NAME} WITH (FORCE)"))
-                c.execute(sa.text(f"CREATE DATABASE {DB_NAME}"))
-            admin.dispose()
-            redis.Redis.from_url(redis_url).flushdb()
-            self.db_url = env["LVMCAL_DATABASE_URL"] = f"{pg}/{DB_NAME}"
-            env["LVMCAL_BROKER_URL"] = redis_url
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port)]
-        if workers:
-            cmd += ["--workers", str(workers)]
-        self.log_path = Path(self.tmp.name) / "serve.log"
-        self.log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=self.log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
-        self.base = f"http://127.0.0.1:{self.port}"
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(self.base + "/v1/health/ready", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.2)
-        tail = self.log_path.read_text(errors="replace")[-3000:]
-        self.stop()
-        raise RuntimeError(f"server for {mode} did not become ready:\n{tail}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                pass
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        self.log.close()
-        self.tmp.cleanup()
 
 
 class BrokerCounter:
@@ -275,10 +203,10 @@ def _load(base: str, bodies: list[bytes], clients: int) -> dict:
         "codes": {f"{m} {code}": n for (m, code), n in sorted(codes.items())},
         "errors": errors[:10], "seconds": wall,
         "jobs_per_minute": 60.0 * by_status["succeeded"] / wall,
-        "upload_p50_s": _pct(upload_s, 50), "upload_p95_s": _pct(upload_s, 95),
-        "upload_p99_s": _pct(upload_s, 99),
-        "succeeded_p50_s": _pct(done_s, 50), "succeeded_p95_s": _pct(done_s, 95),
-        "succeeded_p99_s": _pct(done_s, 99),
+        "upload_p50_s": pct(upload_s, 50), "upload_p95_s": pct(upload_s, 95),
+        "upload_p99_s": pct(upload_s, 99),
+        "succeeded_p50_s": pct(done_s, 50), "succeeded_p95_s": pct(done_s, 95),
+        "succeeded_p99_s": pct(done_s, 99),
         "job_ids": sorted(set(accepted.values())),
     }
 
@@ -318,7 +246,7 @@ def _duplicates(db_url: str, job_ids: list[str]) -> dict:
 
 def run_mode(mode: str, args) -> dict:
     workers = 2 if mode == "distributed" else args.embedded_workers
-    srv = Server(mode, args.pg, args.redis, workers)
+    srv = Server(mode, args.pg, args.redis, workers=workers, db_name=DB_NAME, prefix="lvmcal-load-")
     try:
         with httpx.Client(base_url=srv.base, timeout=60) as c:
             _prepare(c)

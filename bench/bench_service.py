@@ -29,11 +29,7 @@ import argparse
 import json
 import os
 import platform
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.harness import Server, pct  # noqa: E402
 from tests.support.sessions import (  # noqa: E402
     relative_lengths,
     selfcal_truth,
@@ -53,72 +50,6 @@ from tests.support.wmps_sessions import measure_upload, orientation_upload  # no
 REVIEWER = {"X-Actor": "bench.reviewer", "X-Roles": "reviewer"}
 POLL_S = 0.02
 DEADLINE_S = 120.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _pct(xs: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
-
-
-class Server:
-    """``lvmcal serve`` in a subprocess with its own data directory (and database)."""
-
-    def __init__(self, mode: str, pg: str, redis_url: str):
-        self.port = _free_port()
-        self.tmp = tempfile.TemporaryDirectory(prefix="lvmcal-bench-")
-        env = {**os.environ, "LVMCAL_DATA_DIR": self.tmp.name}
-        for k in ("LVMCAL_DATABASE_URL", "LVMCAL_BROKER_URL"):
-            env.pop(k, None)
-        workers = "1" if mode == "embedded1" else "2"
-        if mode == "distributed":
-            import redis
-            import sqlalchemy as sa
-
-            admin = sa.create_engine(pg + "/postgres", isolation_level="AUTOCOMMIT")
-            with admin.connect() as c:
-                c.execute(sa.text("DROP DATABASE IF EXISTS lvmcal_bench WITH (FORCE)"))
-                c.execute(sa.text("CREATE DATABASE lvmcal_bench"))
-            admin.dispose()
-            redis.Redis.from_url(redis_url).flushdb()
-            env["LVMCAL_DATABASE_URL"] = pg + "/lvmcal_bench"
-            env["LVMCAL_BROKER_URL"] = redis_url
-        self.log = open(Path(self.tmp.name) / "serve.log", "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port),
-             "--workers", workers], cwd=ROOT, env=env, stdout=self.log,
-            stderr=subprocess.STDOUT, start_new_session=True)
-        self.base = f"http://127.0.0.1:{self.port}"
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(self.base + "/v1/health/ready", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.2)
-        self.stop()
-        raise RuntimeError(f"server for {mode} did not become ready")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        self.log.close()
-        self.tmp.cleanup()
 
 
 def _selfcal_body(network: str, k: int) -> bytes:
@@ -166,8 +97,8 @@ def _latency(c: httpx.Client, bodies: list[bytes]) -> dict:
         if rr is not None:
             ready.append(rr)
     return {"n": len(bodies), "failed": failed,
-            "p50_s": _pct(done, 50), "p95_s": _pct(done, 95), "p99_s": _pct(done, 99),
-            "report_ready_p50_s": _pct(ready, 50), "report_ready_p95_s": _pct(ready, 95)}
+            "p50_s": pct(done, 50), "p95_s": pct(done, 95), "p99_s": pct(done, 99),
+            "report_ready_p50_s": pct(ready, 50), "report_ready_p95_s": pct(ready, 95)}
 
 
 def _throughput(c: httpx.Client, bodies: list[bytes]) -> dict:
@@ -239,12 +170,13 @@ def _liveness_during_uploads(c: httpx.Client, n_uploads: int = 6) -> dict:
         time.sleep(0.01)
     th.join(timeout=120)
     return {"upload_bytes": len(big), "uploads": n_uploads, "probes": len(lat),
-            "p50_ms": 1e3 * _pct(lat, 50), "p99_ms": 1e3 * _pct(lat, 99),
+            "p50_ms": 1e3 * pct(lat, 50), "p99_ms": 1e3 * pct(lat, 99),
             "max_ms": 1e3 * max(lat, default=float("nan"))}
 
 
 def run_mode(mode: str, args) -> dict:
-    srv = Server(mode, args.pg, args.redis)
+    srv = Server(mode, args.pg, args.redis, workers=1 if mode == "embedded1" else 2,
+                 db_name="lvmcal_bench")
     try:
         with httpx.Client(base_url=srv.base, timeout=30) as c:
             assert c.post("/v1/networks", json={"id": "cell", "name": "bench",

@@ -46,10 +46,12 @@ log = logging.getLogger(__name__)
 
 
 class SignInRequired(Exception):
-    """No (valid) console session: the console answers with the sign-in page."""
+    """No (valid) console session: the console answers with the sign-in page. ``reason``:
+    "" (no session cookie), "ended" (signed out), "expired" (lifetime or idle timeout),
+    "revoked" (its key was revoked or expired)."""
 
     def __init__(self, reason: str = "") -> None:
-        super().__init__(reason)
+        super().__init__(reason or "no console session")
         self.reason = reason
 
 
@@ -96,14 +98,14 @@ def session_actor(db: Session, token: str | None) -> Actor:
     row = db.get(ConsoleSession, _digest(token))
     now = utcnow()
     if row is None or row.ended_at is not None:
-        raise SignInRequired("your session has ended; sign in again")
+        raise SignInRequired("ended")
     idle = timedelta(minutes=get_settings().console_idle_minutes)
     if row.expires_at <= now or row.last_seen_at + idle <= now:
-        raise SignInRequired("your session expired; sign in again")
+        raise SignInRequired("expired")
     key = db.get(ApiKey, row.key_id)
     if key is None or key.revoked_at is not None or (
             key.expires_at is not None and key.expires_at <= now):
-        raise SignInRequired("the API key of your session was revoked or expired")
+        raise SignInRequired("revoked")
     if now - row.last_seen_at >= _TOUCH_EVERY:
         row.last_seen_at = now
     return Actor(key.name, frozenset(key.roles), key.site_id, key.id)

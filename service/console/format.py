@@ -7,7 +7,7 @@ import math
 from datetime import UTC, datetime
 from typing import Any
 
-from markupsafe import Markup, escape
+from markupsafe import Markup
 
 #: verdict -> (symbol, text); the CSS class adds colour
 VERDICTS = {"pass": ("✓", "PASS"), "fail": ("✗", "FAIL"), "warn": ("!", "WARN")}
@@ -77,4 +77,4 @@ def short(value: str | None, n: int = 12) -> str:
 
 def register(env) -> None:
     env.filters.update(when=when, num=num, fixed=fixed, verdict=verdict, status=status,
-                       short=short, e=escape)
+                       short=short)

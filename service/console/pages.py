@@ -24,7 +24,7 @@ from fastapi.templating import Jinja2Templates
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
-from schemas.versions import ActivateBody, ApproveBody, ReasonBody
+from schemas.versions import OVERRIDE_MIN_LENGTH, ActivateBody, ApproveBody, ReasonBody
 from service.api.deps import db_session
 from service.api.routes import audit as audit_routes
 from service.api.routes import jobs as job_routes
@@ -84,13 +84,6 @@ def _return_to(request: Request) -> str:
     return request.url.path.rsplit("/", 1)[0] or "/console/"
 
 
-def _signin_reason(message: str) -> str:
-    for code, text in (("revoked", "revoked"), ("expired", "expired"), ("ended", "ended")):
-        if text in message:
-            return code
-    return ""
-
-
 class ConsoleRoute(APIRoute):
     """Console routes answer HTML: no session -> the sign-in page; a use-case error -> an
     error page with its status; invalid query parameters -> a 422 page."""
@@ -103,8 +96,8 @@ class ConsoleRoute(APIRoute):
                 return await handler(request)
             except auth.SignInRequired as exc:
                 query = {"next": _return_to(request)}
-                if reason := _signin_reason(exc.reason):
-                    query["why"] = reason
+                if exc.reason:
+                    query["why"] = exc.reason
                 return RedirectResponse(f"/console/sign-in?{urlencode(query)}", 303)
             except UseCaseError as exc:
                 return error_page(request, exc.status, exc.title, exc.detail, exc.reason)
@@ -121,10 +114,9 @@ router = APIRouter(prefix="/console", route_class=ConsoleRoute, include_in_schem
 
 @dataclass(frozen=True)
 class Viewer:
-    """The signed-in actor, its session token and the CSRF token of its forms."""
+    """The signed-in actor and the CSRF token of its forms."""
 
     actor: Actor
-    token: str
     csrf: str
 
 
@@ -134,13 +126,13 @@ def viewer(request: Request, db: Session = Depends(db_session)) -> Viewer:
         actor = auth.session_actor(db, token)
     finally:
         db.commit()  # end the lookup's transaction (SQLite: release the lock at once)
-    return Viewer(actor, token, auth.csrf_token(token))
+    return Viewer(actor, auth.csrf_token(token))
 
 
 def page(request: Request, name: str, ctx: dict[str, Any], status: int = 200,
          who: Viewer | None = None) -> HTMLResponse:
     section = {"jobs.html": "jobs", "audit.html": "audit"}.get(name, "networks")
-    ctx = {"viewer": who, "actor": who.actor if who else None,
+    ctx = {"actor": who.actor if who else None,
            "csrf": who.csrf if who else None, "section": section, **ctx}
     resp = templates.TemplateResponse(request, name, ctx, status_code=status)
     resp.headers.update(HEADERS)
@@ -153,20 +145,27 @@ def error_page(request: Request, status: int, title: str, detail: str,
                                         "reason": reason}, status)
 
 
-def _page_link(request: Request, cursor: str | None) -> str | None:
-    """The URL of the next page: this URL's query with ``cursor`` replaced."""
-    if cursor is None:
-        return None
+def _pages(request: Request, cursor: str | None, next_cursor: str | None,
+           path: str | None = None) -> dict[str, Any]:
+    """Links of a cursor-paged list: ``next`` (this URL, or ``path`` with this query, with
+    the list's next_cursor) and ``first`` (the same without a cursor, when not on the first
+    page already)."""
     query = {k: v for k, v in request.query_params.items() if k != "cursor" and v}
-    return f"{request.url.path}?{urlencode({**query, 'cursor': cursor})}"
+    path = path or request.url.path
+    return {"next": f"{path}?{urlencode({**query, 'cursor': next_cursor})}"
+            if next_cursor else None,
+            "first": (f"{path}?{urlencode(query)}" if query else path) if cursor else None}
 
 
-def _first_link(request: Request, cursor: str | None) -> str | None:
-    """The URL of the first page (this URL without ``cursor``), when not on it."""
-    if cursor is None:
-        return None
-    query = {k: v for k, v in request.query_params.items() if k != "cursor" and v}
-    return f"{request.url.path}?{urlencode(query)}" if query else request.url.path
+def allowed(permission: str) -> Callable[..., Viewer]:
+    """Dependency: the signed-in :class:`Viewer`, refused (403 page) without
+    ``permission`` -- the console's :func:`service.security.requires`."""
+
+    def dependency(who: Viewer = Depends(viewer)) -> Viewer:
+        who.actor.require_permission(permission)
+        return who
+
+    return dependency
 
 
 # ------------------------------------------------------------------------ sign in / out
@@ -222,28 +221,27 @@ def sign_out(request: Request, csrf: str = Form("", max_length=200),
 @router.get("/networks")
 def networks(request: Request, cursor: str | None = Query(None, max_length=300),
              kind: str | None = Query(None, pattern="^(multilateration|wmps)?$"),
-             who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> HTMLResponse:
-    who.actor.require_permission("read")
+             who: Viewer = Depends(allowed("read")),
+             db: Session = Depends(db_session)) -> HTMLResponse:
     listed = network_routes.list_networks(limit=50, cursor=cursor, kind=kind or None, db=db,
                                           actor=who.actor)
     overview = registry.versions_overview(db, [n.id for n in listed.items])
     return page(request, "networks.html", {
         "networks": listed.items, "overview": overview, "kind": kind or "",
-        "next": _page_link(request, listed.next_cursor),
-        "first": _first_link(request, cursor)}, who=who)
+        **_pages(request, cursor, listed.next_cursor)}, who=who)
 
 
 @router.get("/networks/{network_id}")
 def network(request: Request, network_id: str, cursor: str | None = Query(None, max_length=300),
-            who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> HTMLResponse:
-    who.actor.require_permission("read")
+            who: Viewer = Depends(allowed("read")),
+            db: Session = Depends(db_session)) -> HTMLResponse:
     net = visible_network(db, network_id, who.actor.site)
     listed = version_routes.list_versions(network_id, status=None, kind=None, limit=50,
                                           cursor=cursor, order="desc", db=db)
     drift = history.consecutive_drift(db, network_id)  # as GET .../drift/consecutive
     return page(request, "network.html", {
-        "net": net, "versions": listed.items, "next": _page_link(request, listed.next_cursor),
-        "first": _first_link(request, cursor), "drift": drift,
+        "net": net, "versions": listed.items, **_pages(request, cursor, listed.next_cursor),
+        "drift": drift,
         "drift_svg": drift_svg(drift), "tolerances": net.tolerances or {},
         "tolerance_units": TOLERANCE_UNITS}, who=who)
 
@@ -263,15 +261,16 @@ def _version_context(db: Session, who: Viewer, network_id: str, number: int,
     return {"net": net, "v": out, "record": record, "numbers": numbers, "diff": diff,
             "compare": compare, "allowed": allowed, "can_review": who.actor.can("review"),
             "own": normalise_actor(v.created_by) == normalise_actor(who.actor.name),
-            "state": registry.state_hash(v), "error": None, "done": None, "form": {}}
+            "state": registry.state_hash(v), "error": None, "done": None, "form": {},
+            "override_min": OVERRIDE_MIN_LENGTH}
 
 
 @router.get("/networks/{network_id}/versions/{number}")
 def version(request: Request, network_id: str, number: version_routes.VersionNumber,
             compare: int | None = Query(None, ge=1, le=2**31 - 1),
             done: str | None = Query(None, pattern="^(approve|reject|activate|retire)$"),
-            who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> HTMLResponse:
-    who.actor.require_permission("read")
+            who: Viewer = Depends(allowed("read")),
+            db: Session = Depends(db_session)) -> HTMLResponse:
     ctx = _version_context(db, who, network_id, number, compare)
     ctx["done"] = done
     return page(request, "version.html", ctx, who=who)
@@ -330,10 +329,9 @@ def transition(request: Request, network_id: str, action: str,
 
 @router.get("/networks/{network_id}/versions/{number}/report.html")
 def version_report(request: Request, network_id: str,
-                   number: version_routes.VersionNumber, who: Viewer = Depends(viewer),
+                   number: version_routes.VersionNumber, who: Viewer = Depends(allowed("read")),
                    db: Session = Depends(db_session)) -> Response:
     """The version's HTML report: the bytes the API serves at .../report.html."""
-    who.actor.require_permission("read")
     visible_network(db, network_id, who.actor.site)
     resp = report_routes.version_report_response(network_id, number, "html", request, db)
     return _document(request, resp, f"Report of version {number}")
@@ -341,10 +339,9 @@ def version_report(request: Request, network_id: str,
 
 @router.get("/networks/{network_id}/versions/{number}/record.json")
 def version_record(request: Request, network_id: str,
-                   number: version_routes.VersionNumber, who: Viewer = Depends(viewer),
+                   number: version_routes.VersionNumber, who: Viewer = Depends(allowed("read")),
                    db: Session = Depends(db_session)) -> Response:
     """The calibration record to file, as the API's .../record.json."""
-    who.actor.require_permission("read")
     visible_network(db, network_id, who.actor.site)
     return version_routes.get_record(network_id, number, None, db)
 
@@ -374,23 +371,21 @@ def jobs(request: Request, network_id: str | None = Query(None, max_length=64),
          status: str | None = Query(None, pattern="^(queued|running|succeeded|failed)?$"),
          kind: str | None = Query(None, max_length=64, pattern=r"^([a-z]+\.[a-z]+)?$"),
          cursor: str | None = Query(None, max_length=300),
-         who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> HTMLResponse:
-    who.actor.require_permission("read")
+         who: Viewer = Depends(allowed("read")),
+            db: Session = Depends(db_session)) -> HTMLResponse:
     listed = job_routes.list_jobs(network_id=network_id or None, status_=status or None,
                                   kind=kind or None, limit=50, cursor=cursor, db=db,
                                   actor=who.actor)
     return page(request, "jobs.html", {
         "jobs": listed.items, "filters": {"network_id": network_id or "",
                                           "status": status or "", "kind": kind or ""},
-        "next": _page_link(request, listed.next_cursor),
-        "first": _first_link(request, cursor)}, who=who)
+        **_pages(request, cursor, listed.next_cursor)}, who=who)
 
 
 @router.get("/jobs/{job_id}/report.html")
-def job_report(request: Request, job_id: str, who: Viewer = Depends(viewer),
+def job_report(request: Request, job_id: str, who: Viewer = Depends(allowed("read")),
                db: Session = Depends(db_session)) -> Response:
     """A job's HTML report: the bytes the API serves at /v1/jobs/{id}/report.html."""
-    who.actor.require_permission("read")
     visible_job(db, job_id, who.actor.site)
     resp = report_routes.job_report_response(job_id, "html", request, db)
     return _document(request, resp, f"Report of job {job_id}")
@@ -405,7 +400,8 @@ def _audit_context(request: Request, db: Session, who: Viewer, filters: dict[str
         action=filters["action"] or None, actor_name=filters["actor"] or None, limit=100,
         cursor=cursor, db=db, actor=who.actor)
     return {"events": listed.items, "filters": filters,
-            "next": _page_link(request, listed.next_cursor), "first": _first_link(request, cursor),
+            # the list's own page, also when shown under the verify form's POST
+            **_pages(request, cursor, listed.next_cursor, "/console/audit"),
             "verification": None}
 
 
@@ -414,8 +410,8 @@ def audit(request: Request, network_id: str = Query("", max_length=64),
           subject_id: str = Query("", max_length=64), action: str = Query("", max_length=64),
           actor: str = Query("", max_length=200),
           cursor: str | None = Query(None, max_length=300),
-          who: Viewer = Depends(viewer), db: Session = Depends(db_session)) -> HTMLResponse:
-    who.actor.require_permission("audit")
+          who: Viewer = Depends(allowed("audit")),
+          db: Session = Depends(db_session)) -> HTMLResponse:
     filters = {"network_id": network_id, "subject_id": subject_id, "action": action,
                "actor": actor}
     return page(request, "audit.html", _audit_context(request, db, who, filters, cursor),
@@ -424,11 +420,10 @@ def audit(request: Request, network_id: str = Query("", max_length=64),
 
 @router.post("/audit/verify")
 def audit_verify(request: Request, csrf: str = Form("", max_length=200),
-                 versions: bool = Form(False), who: Viewer = Depends(viewer),
+                 versions: bool = Form(False), who: Viewer = Depends(allowed("audit")),
                  db: Session = Depends(db_session)) -> HTMLResponse:
     """Recompute the chain (and, if asked, every version's hashes) as /v1/audit/verify."""
     auth.check_csrf(request, csrf, who.csrf)
-    who.actor.require_permission("audit")
     result = audit_routes.verify(versions=versions, db=db, actor=who.actor)
     empty = {"network_id": "", "subject_id": "", "action": "", "actor": ""}
     ctx = _audit_context(request, db, who, empty, None)

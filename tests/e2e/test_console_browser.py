@@ -1,9 +1,8 @@
 """The web console in a real headless browser, against a live ``lvmcal serve``.
 
-Keys of site plant-a: Sam (submitter), Rita (reviewer), Rob (submitter and reviewer: he
-reviews others' work but uploads too); of site plant-b: Bea (admin). Sam uploads two
-self-calibrations of cell-a (two versions that pass) and one of cell-f, whose tolerances
-are too tight for it to pass; Rob uploads a third of cell-a. Then, in the browser: sign in,
+The people, networks and sessions are tests/support/console_site.py's: Sam (submitter),
+Rita (reviewer) and Rob (both) of plant-a, Bea (admin) of plant-b; cell-a with versions 1
+and 2 by Sam and 3 by Rob, cell-f whose version 1 fails. Then, in the browser: sign in,
 open a network, read a version's report, approve and activate as a reviewer (refused as a
 submitter, refused for one's own version, an override for the FAIL), see the drift, compare
 versions, filter jobs, verify the audit chain, and site B sees nothing of site A. A
@@ -15,13 +14,10 @@ from __future__ import annotations
 import struct
 
 import httpx
-import numpy as np
 import pytest
 
-from service.db.engine import unit_of_work
-from service.keys import create_key
 from tests.integration.conftest import free_port, start_serve, wait_for
-from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
+from tests.support.console_site import auth, create_people, populate
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -41,13 +37,7 @@ def console(env, tmp_path, monkeypatch):
     """A live service with keys, networks and finished self-calibrations; yields
     (base URL, keys)."""
     monkeypatch.setenv("LVMCAL_REPORTS_PDF", "0")  # the console shows the HTML
-    keys = {}
-    with unit_of_work() as db:
-        for name, site, roles in (("Sam", "plant-a", ["submitter"]),
-                                  ("Rita", "plant-a", ["reviewer"]),
-                                  ("Rob", "plant-a", ["submitter", "reviewer"]),
-                                  ("Bea", "plant-b", ["admin"])):
-            keys[name] = create_key(db, site=site, name=name, roles=roles, created_by="test")[1]
+    keys = create_people()
     port = free_port()
     proc = start_serve({**env, "LVMCAL_REPORTS_PDF": "0"}, tmp_path, port)
     base = f"http://127.0.0.1:{port}"
@@ -60,50 +50,22 @@ def console(env, tmp_path, monkeypatch):
         proc.wait(30)
 
 
-def _h(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
-
-
-def _upload(c: httpx.Client, key: str, network: str, seed: int) -> str:
-    rng = np.random.default_rng(seed)
-    stations, home, targets = selfcal_truth(rng)
-    lengths = relative_lengths(stations, home, targets, 0.001, rng)
-    r = c.post("/v1/sessions", json=selfcal_upload(network, lengths, 0.001, nominal=stations),
-               headers=_h(key))
-    assert r.status_code == 202, r.text
-    return r.json()["job"]["id"]
-
-
 def _populate(c: httpx.Client, keys: dict[str, str]) -> None:
-    for key, body in ((keys["Sam"], {"id": "cell-a", "name": "Wing cell A",
-                                     "kind": "multilateration"}),
-                      (keys["Rita"], {"id": "cell-f", "name": "Fixture cell F",
-                                      "kind": "multilateration",
-                                      "tolerances": {"max_parameter_sigma": 1e-6}}),
-                      (keys["Bea"], {"id": "cell-b", "name": "Plant B cell",
-                                     "kind": "multilateration"})):
-        assert c.post("/v1/networks", json=body, headers=_h(key)).status_code == 201
-    # seeds whose sessions pass the default tolerances (seed 4 does not: its geometry
-    # gives a station sigma of 0.0505 mm against 0.05 mm)
-    jobs = [(keys["Sam"], _upload(c, keys["Sam"], "cell-a", 3)),
-            (keys["Sam"], _upload(c, keys["Sam"], "cell-a", 5)),
-            (keys["Rob"], _upload(c, keys["Rob"], "cell-a", 6)),
-            (keys["Sam"], _upload(c, keys["Sam"], "cell-f", 7)),
-            (keys["Bea"], _upload(c, keys["Bea"], "cell-b", 8))]
+    jobs = [(keys[who], job) for who, job in populate(c, keys)]
     for key, job in jobs:  # in order: cell-a's versions are 1 (Sam), 2 (Sam), 3 (Rob)
         def ready(key=key, job=job):
-            j = c.get(f"/v1/jobs/{job}", headers=_h(key)).json()
+            j = c.get(f"/v1/jobs/{job}", headers=auth(key)).json()
             assert j["status"] != "failed", j
             return j["status"] == "succeeded" and j["report"] == "ready" and j
         wait_for(ready, 180, f"job {job} and its report")
-    verdicts = [c.get(f"/v1/networks/{n}/versions/{k}", headers=_h(keys["Rita"])).json()
+    verdicts = [c.get(f"/v1/networks/{n}/versions/{k}", headers=auth(keys["Rita"])).json()
                 ["qa_verdict"] for n, k in (("cell-a", 1), ("cell-a", 2), ("cell-f", 1))]
     assert verdicts == ["pass", "pass", "fail"]
     for n in (1, 2, 3):  # the version documents are rendered after the job's
         wait_for(lambda n=n: c.get(f"/v1/networks/cell-a/versions/{n}",
-                                   headers=_h(keys["Rita"])).json()["report"] == "ready",
+                                   headers=auth(keys["Rita"])).json()["report"] == "ready",
                  120, f"report of cell-a v{n}")
-    wait_for(lambda: c.get("/v1/networks/cell-f/versions/1", headers=_h(keys["Rita"])
+    wait_for(lambda: c.get("/v1/networks/cell-f/versions/1", headers=auth(keys["Rita"])
                            ).json()["report"] == "ready", 120, "report of cell-f v1")
 
 

@@ -16,11 +16,12 @@ from sqlalchemy import select, text, update
 
 from service.db.engine import get_engine, unit_of_work
 from service.db.models import ConsoleSession, utcnow
-from service.keys import create_key, revoke_key
+from service.keys import revoke_key
 from service.settings import get_settings
 from service.usecases.jobs import execute_job
 from service.usecases.reports import render_report
-from tests.support.sessions import relative_lengths, selfcal_truth, selfcal_upload
+from tests.support.console_site import create_people, populate
+from tests.support.sessions import selfcal_upload
 
 BASE = "https://testserver"
 SAME_ORIGIN = {"Origin": BASE}
@@ -28,41 +29,18 @@ SAME_ORIGIN = {"Origin": BASE}
 
 @pytest.fixture
 def site(env, monkeypatch):
-    """Keys at plant-a (submitter Sam, reviewer Rita, Rob with both roles, auditor Ann),
-    an admin at plant-b; cell-a with versions 1 and 2 by Sam and 3 by Rob (all pass),
-    cell-f (tolerances no session can meet: version 1 fails), cell-b at plant-b. Reports
-    are rendered only where a test asks (:func:`render`: 1-2 s each)."""
+    """tests/support/console_site.py's people, networks and finished self-calibrations
+    (cell-a v1, v2 by Sam, v3 by Rob, all pass; cell-f v1 fails; cell-b at plant-b).
+    Reports are rendered only where a test asks (``render_report``: 1-2 s each)."""
     from service.api.app import create_app
 
     monkeypatch.setenv("LVMCAL_REPORTS_PDF", "0")
     get_settings.cache_clear()
 
-    keys = {}
-    with unit_of_work() as db:
-        for name, s, roles in (("Sam", "plant-a", ["submitter"]), ("Rita", "plant-a", ["reviewer"]),
-                               ("Rob", "plant-a", ["submitter", "reviewer"]),
-                               ("Ann", "plant-a", ["auditor"]), ("Bea", "plant-b", ["admin"])):
-            keys[name] = create_key(db, site=s, name=name, roles=roles, created_by="test")[1]
+    keys = create_people()
     app = create_app()
     api = TestClient(app, base_url=BASE)
-
-    def h(name):
-        return {"Authorization": f"Bearer {keys[name]}"}
-
-    for who, body in (("Sam", {"id": "cell-a", "name": "A", "kind": "multilateration"}),
-                      ("Rita", {"id": "cell-f", "name": "F", "kind": "multilateration",
-                                "tolerances": {"max_parameter_sigma": 1e-6}}),
-                      ("Bea", {"id": "cell-b", "name": "B", "kind": "multilateration"})):
-        assert api.post("/v1/networks", json=body, headers=h(who)).status_code == 201
-    for who, net, seed in (("Sam", "cell-a", 3), ("Sam", "cell-a", 5), ("Rob", "cell-a", 6),
-                           ("Sam", "cell-f", 7), ("Bea", "cell-b", 8)):
-        rng = np.random.default_rng(seed)
-        stations, home, targets = selfcal_truth(rng)
-        lengths = relative_lengths(stations, home, targets, 0.001, rng)
-        r = api.post("/v1/sessions", json=selfcal_upload(net, lengths, 0.001, nominal=stations),
-                     headers=h(who))
-        assert r.status_code == 202, r.text
-        job = r.json()["job"]["id"]
+    for _who, job in populate(api, keys):
         assert execute_job(job, "test-worker") == "succeeded"
     with api:
         yield app, keys

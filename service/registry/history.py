@@ -59,6 +59,17 @@ def diff_versions(db: Session, network_id: str, number_from: int, number_to: int
     return {"network_id": network_id, "from": version_ref(a), "to": version_ref(b), **out}
 
 
+#: what a timeline keeps of a station's entry in :func:`compare`
+STATION_TEST = ("components", "change", "u_change", "distance", "u_distance", "mahalanobis",
+                "dof", "dof_variance", "critical_value", "p_value", "significant")
+
+
+def station_test(entry: dict[str, Any]) -> dict[str, Any]:
+    """A station's change and drift test from a :func:`compare` entry (distance and
+    u_distance None where the station has no position)."""
+    return {k: entry.get(k) for k in STATION_TEST}
+
+
 def drift_timeline(db: Session, network_id: str, *, statuses: list[str] | None = None,
                    alpha: float = 0.05, correction: Correction = "bonferroni"
                    ) -> dict[str, Any]:
@@ -88,12 +99,7 @@ def drift_timeline(db: Session, network_id: str, *, statuses: list[str] | None =
                 continue
             series[s["station"]].append({
                 "number": v.number, "status": v.status, "created_at": v.created_at,
-                "change": s["change"], "u_change": s["u_change"],
-                "distance": s.get("distance"), "u_distance": s.get("u_distance"),
-                "mahalanobis": s["mahalanobis"], "dof": s["dof"],
-                "dof_variance": s["dof_variance"], "p_value": s["p_value"],
-                "significant": s["significant"],
-            })
+                **station_test(s)})
     out["stations"] = [{"station": k, "points": pts,
                         "drift_detected": any(p["significant"] for p in pts)}
                        for k, pts in series.items()]
@@ -129,12 +135,7 @@ def consecutive_drift(db: Session, network_id: str, *, last: int = 20, alpha: fl
             if not s["tested"]:
                 continue
             series.setdefault(s["station"], []).append({
-                "from": a.number, "to": b.number, "change": s["change"],
-                "u_change": s["u_change"], "components": s["components"],
-                "distance": s.get("distance"), "u_distance": s.get("u_distance"),
-                "mahalanobis": s["mahalanobis"], "dof": s["dof"],
-                "dof_variance": s["dof_variance"], "critical_value": s["critical_value"],
-                "p_value": s["p_value"], "significant": s["significant"]})
+                "from": a.number, "to": b.number, **station_test(s)})
         prev = cur
     out["stations"] = [{"station": k, "steps": steps,
                         "drift_detected": any(p["significant"] for p in steps)}

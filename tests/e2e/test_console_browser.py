@@ -152,14 +152,19 @@ def _walk_through(d, base: str, keys: dict[str, str], shots) -> None:
 
     d.delete_all_cookies()
     d.get(base + "/console/")
-    assert d.switch_to.active_element.get_attribute("id") == "api-key"
+    # autofocus is applied once the page has rendered, which a loaded machine delays
+    WebDriverWait(d, 15).until(
+        lambda drv: drv.switch_to.active_element.get_attribute("id") == "api-key",
+        "the API key field did not get the focus")
     form = _el(d, "html")
     d.switch_to.active_element.send_keys(keys["Sam"], Keys.ENTER)
     WebDriverWait(d, 30).until(staleness_of(form))
     ActionChains(d).send_keys(Keys.TAB).perform()
     assert d.switch_to.active_element.get_attribute("class") == "skip"
     ActionChains(d).send_keys(Keys.ENTER).perform()
-    assert d.switch_to.active_element.get_attribute("id") == "main"
+    WebDriverWait(d, 15).until(
+        lambda drv: drv.switch_to.active_element.get_attribute("id") == "main",
+        "the skip link did not move the focus to the content")
     # networks of plant-a only, with active version and last verdict
     cookie = d.get_cookie("lvmcal_console")
     assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Lax"
